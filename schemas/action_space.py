@@ -1,0 +1,157 @@
+"""Robot action spaces (DESIGN §5): what a session's moves are and which poses they reach.
+
+Both sides need the same answer: the planner to enumerate moves, the simulator to place start poses
+and to interpret a pose it was sent. Everything here is plain numpy.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, ClassVar, Literal, Union
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from .geometry import Box, angles_from_pose, pose_from_angles
+
+GridIndex = tuple[int, int, int, int, int]
+"""(ix, iy, iz, i_elevation, i_azimuth) in a :class:`DroneGridSpace`."""
+
+PlanarState = tuple[float, float, float]
+"""(x, y, yaw) of a :class:`PlanarSpace` robot; yaw is the heading about +Z from +X, radians."""
+
+
+class DroneGridSpace(BaseModel):
+    """Camera positions at the cell centres of a regular grid over ``camera_box``, orientations on an
+    elevation x azimuth grid. A move changes one index by +-1 (azimuth wraps): at most 10 neighbours."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: Literal["drone_grid"] = "drone_grid"
+    camera_box: Box
+    nx: int = Field(ge=1, le=1000)
+    ny: int = Field(ge=1, le=1000)
+    nz: int = Field(ge=1, le=1000)
+    n_elevation: int = Field(default=5, ge=1, le=90)
+    n_azimuth: int = Field(default=10, ge=1, le=360)
+    elevation_min_deg: float = Field(default=-60.0, gt=-90.0, lt=90.0)
+    elevation_max_deg: float = Field(default=60.0, gt=-90.0, lt=90.0)
+
+    @model_validator(mode="after")
+    def _elevation_order(self) -> "DroneGridSpace":
+        if self.elevation_max_deg < self.elevation_min_deg:
+            raise ValueError("elevation_max_deg must be >= elevation_min_deg")
+        return self
+
+    # Moves in the order used for deterministic tie-breaking.
+    MOVES: ClassVar[tuple[tuple[str, int, int], ...]] = (
+        ("x+", 0, 1), ("x-", 0, -1), ("y+", 1, 1), ("y-", 1, -1), ("z+", 2, 1), ("z-", 2, -1),
+        ("elev+", 3, 1), ("elev-", 3, -1), ("azim+", 4, 1), ("azim-", 4, -1),
+    )
+
+    @property
+    def shape(self) -> tuple[int, int, int, int, int]:
+        return (self.nx, self.ny, self.nz, self.n_elevation, self.n_azimuth)
+
+    @property
+    def n_poses(self) -> int:
+        return int(np.prod(self.shape))
+
+    @property
+    def step(self) -> np.ndarray:
+        """Grid spacing per axis, metres."""
+        return self.camera_box.extent / np.array([self.nx, self.ny, self.nz])
+
+    def elevations(self) -> np.ndarray:
+        if self.n_elevation == 1:
+            return np.array([math.radians((self.elevation_min_deg + self.elevation_max_deg) / 2.0)])
+        return np.radians(np.linspace(self.elevation_min_deg, self.elevation_max_deg, self.n_elevation))
+
+    def azimuths(self) -> np.ndarray:
+        return 2.0 * math.pi * np.arange(self.n_azimuth) / self.n_azimuth
+
+    def position(self, ix: int, iy: int, iz: int) -> np.ndarray:
+        return np.asarray(self.camera_box.min) + (np.array([ix, iy, iz]) + 0.5) * self.step
+
+    def positions(self) -> np.ndarray:
+        """All grid positions, shape [nx, ny, nz, 3]."""
+        idx = np.stack(np.meshgrid(np.arange(self.nx), np.arange(self.ny), np.arange(self.nz), indexing="ij"), -1)
+        return np.asarray(self.camera_box.min) + (idx + 0.5) * self.step
+
+    def contains_index(self, index: GridIndex) -> bool:
+        return all(0 <= i < n for i, n in zip(index, self.shape))
+
+    def pose(self, index: GridIndex) -> np.ndarray:
+        ix, iy, iz, ie, ia = index
+        if not self.contains_index(index):
+            raise ValueError(f"grid index {tuple(index)} is outside the grid of shape {self.shape}")
+        return pose_from_angles(self.position(ix, iy, iz), self.elevations()[ie], self.azimuths()[ia])
+
+    def neighbours(self, index: GridIndex) -> list[tuple[str, GridIndex]]:
+        """Valid one-index moves from ``index`` as ``(label, new_index)``, in :attr:`MOVES` order."""
+        out = []
+        for label, axis, delta in self.MOVES:
+            new = list(index)
+            new[axis] += delta
+            if axis == 4:
+                if self.n_azimuth < 2 or (self.n_azimuth == 2 and delta < 0):
+                    continue  # with two azimuths, +1 and -1 reach the same pose: keep one
+                new[axis] %= self.n_azimuth
+            elif not 0 <= new[axis] < self.shape[axis]:
+                continue
+            out.append((label, tuple(new)))
+        return out
+
+    def nearest_index(self, T_wc: np.ndarray) -> GridIndex:
+        """The grid pose closest to ``T_wc`` (position by cell, then nearest elevation and azimuth)."""
+        T = np.asarray(T_wc, dtype=np.float64)
+        cell = np.floor((T[:3, 3] - np.asarray(self.camera_box.min)) / self.step).astype(int)
+        cell = np.clip(cell, 0, np.array([self.nx, self.ny, self.nz]) - 1)
+        elevation, azimuth = angles_from_pose(T)
+        ie = int(np.argmin(np.abs(self.elevations() - elevation)))
+        diff = np.abs((self.azimuths() - azimuth + math.pi) % (2 * math.pi) - math.pi)
+        ia = int(np.argmin(diff))
+        return (int(cell[0]), int(cell[1]), int(cell[2]), ie, ia)
+
+
+class PlanarSpace(BaseModel):
+    """A wheeled robot: camera at a fixed height and pitch, state (x, y, yaw); actions forward by
+    ``step`` metres, turn left / right by ``turn_deg``. The robot stays inside ``area``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: Literal["planar"] = "planar"
+    area: Box = Field(description="region the camera centre may occupy; its z range is ignored")
+    camera_height: float = Field(default=1.2, allow_inf_nan=False, description="camera z, metres")
+    pitch_deg: float = Field(default=0.0, gt=-90.0, lt=90.0, description="camera elevation, degrees")
+    step: float = Field(default=0.5, gt=0.0, description="forward move, metres")
+    turn_deg: float = Field(default=30.0, gt=0.0, le=180.0, description="turn angle, degrees")
+
+    MOVES: ClassVar[tuple[str, ...]] = ("forward", "turn_left", "turn_right")
+
+    def pose(self, state: PlanarState) -> np.ndarray:
+        x, y, yaw = state
+        return pose_from_angles((x, y, self.camera_height), math.radians(self.pitch_deg), yaw)
+
+    def inside(self, x: float, y: float) -> bool:
+        lo, hi = self.area.min, self.area.max
+        return lo[0] <= x <= hi[0] and lo[1] <= y <= hi[1]
+
+    def neighbours(self, state: PlanarState) -> list[tuple[str, PlanarState]]:
+        x, y, yaw = state
+        turn = math.radians(self.turn_deg)
+        out: list[tuple[str, PlanarState]] = []
+        fx, fy = x + self.step * math.cos(yaw), y + self.step * math.sin(yaw)
+        if self.inside(fx, fy):
+            out.append(("forward", (fx, fy, yaw)))
+        out.append(("turn_left", (x, y, (yaw + turn) % (2 * math.pi))))
+        out.append(("turn_right", (x, y, (yaw - turn) % (2 * math.pi))))
+        return out
+
+    def state_of(self, T_wc: np.ndarray) -> PlanarState:
+        T = np.asarray(T_wc, dtype=np.float64)
+        _, yaw = angles_from_pose(T)
+        return (float(T[0, 3]), float(T[1, 3]), yaw)
+
+
+ActionSpace = Annotated[Union[DroneGridSpace, PlanarSpace], Field(discriminator="kind")]

@@ -1,0 +1,36 @@
+"""The closed set of error codes carried by ``reply_err`` and the error body itself."""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Any
+
+from pydantic import BaseModel, Field
+
+
+class ErrorCode(str, Enum):
+    """Why a request failed. Closed on purpose: clients branch on these values."""
+
+    INVALID_ARGUMENT = "invalid_argument"
+    """The request is malformed or a value is out of its domain (shape, dtype, NaN, non-rigid pose)."""
+    NOT_FOUND = "not_found"
+    """The session named in the key does not exist (never created, or closed)."""
+    FAILED_PRECONDITION = "failed_precondition"
+    """The request is well formed but the session is not in a state to answer it (plan before any
+    observe, protocol version mismatch)."""
+    RESOURCE_EXHAUSTED = "resource_exhausted"
+    """A size limit was exceeded (image too large, too many sessions)."""
+    UNIMPLEMENTED = "unimplemented"
+    """Unknown procedure or unknown strategy."""
+    UNAVAILABLE = "unavailable"
+    """The planner cannot serve now (shutting down); retrying later may succeed."""
+    INTERNAL = "internal"
+    """A bug in the planner. The session was left as it was before the request."""
+
+
+class ErrorBody(BaseModel):
+    """Payload of every ``reply_err``: what was wrong and what was expected."""
+
+    code: ErrorCode
+    message: str
+    details: dict[str, Any] = Field(default_factory=dict)

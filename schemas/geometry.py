@@ -1,0 +1,219 @@
+"""Geometric conventions shared by every process (DESIGN §3).
+
+World frame: right-handed, Z up. Camera frame: OpenCV (+X right, +Y down, +Z forward). A pose is a
+4x4 camera-to-world matrix ``T_wc``. Elevation is the pitch of the optical axis above the horizontal
+plane; azimuth is its heading about +Z, from +X towards +Y. Angles are radians unless a name says deg.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler, model_validator
+from pydantic_core import core_schema
+
+from .codec import CodecError, decode_array, is_encoded_array
+
+RIGIDITY_TOLERANCE = 1e-4
+
+
+class _NDArrayAnnotation:
+    """Pydantic adapter: accept an ndarray, an encoded ``{dtype, shape, data}`` map or nested lists."""
+
+    @classmethod
+    def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        def validate(value: Any) -> np.ndarray:
+            if isinstance(value, np.ndarray):
+                return value
+            if is_encoded_array(value):
+                try:
+                    return decode_array(value)
+                except CodecError as exc:
+                    raise ValueError(str(exc)) from None
+            if isinstance(value, (list, tuple)):
+                array = np.asarray(value)
+                if array.dtype == object:
+                    raise ValueError("nested lists must be rectangular and numeric")
+                return array
+            raise ValueError(f"expected an array ({{dtype, shape, data}} map or nested lists), got {type(value).__name__}")
+
+        return core_schema.no_info_plain_validator_function(
+            validate,
+            serialization=core_schema.plain_serializer_function_ser_schema(
+                lambda a: a.tolist(), when_used="json"
+            ),
+        )
+
+
+NDArray = Annotated[np.ndarray, _NDArrayAnnotation]
+"""A numpy array field; dtype and shape are checked by the model that holds it."""
+
+
+def check_rigid(matrix: Any, tolerance: float = RIGIDITY_TOLERANCE) -> np.ndarray:
+    """Return ``matrix`` as a float64 4x4 rigid transform or raise ``ValueError`` saying why not."""
+    T = np.asarray(matrix)
+    if T.shape != (4, 4):
+        raise ValueError(f"pose must be a 4x4 camera-to-world matrix, got shape {T.shape}")
+    if not np.issubdtype(T.dtype, np.floating) and not np.issubdtype(T.dtype, np.integer):
+        raise ValueError(f"pose must be numeric (float64 on the wire), got dtype {T.dtype}")
+    T = T.astype(np.float64)
+    if not np.all(np.isfinite(T)):
+        raise ValueError("pose contains NaN or infinite values")
+    if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > tolerance:
+        raise ValueError(f"pose last row must be [0, 0, 0, 1], got {T[3].tolist()}")
+    R = T[:3, :3]
+    orthogonality = float(np.max(np.abs(R.T @ R - np.eye(3))))
+    if orthogonality > tolerance:
+        raise ValueError(
+            f"pose rotation is not orthonormal (max |R^T R - I| = {orthogonality:.2e} > {tolerance:g}); "
+            "scale or shear is not allowed"
+        )
+    det = float(np.linalg.det(R))
+    if abs(det - 1.0) > tolerance:
+        raise ValueError(f"pose rotation must have det +1 (a proper rotation), got {det:.6f}")
+    return T
+
+
+class _PoseAnnotation(_NDArrayAnnotation):
+    @classmethod
+    def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
+        array_schema = super().__get_pydantic_core_schema__(source, handler)
+        return core_schema.no_info_after_validator_function(check_rigid, array_schema)
+
+
+PoseMatrix = Annotated[np.ndarray, _PoseAnnotation]
+"""A validated rigid 4x4 camera-to-world matrix (float64)."""
+
+
+class Intrinsics(BaseModel):
+    """Pinhole intrinsics in pixels, no distortion."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    fx: float = Field(gt=0, allow_inf_nan=False, description="focal length along x, pixels")
+    fy: float = Field(gt=0, allow_inf_nan=False, description="focal length along y, pixels")
+    cx: float = Field(allow_inf_nan=False, description="principal point x, pixels")
+    cy: float = Field(allow_inf_nan=False, description="principal point y, pixels")
+    width: int = Field(ge=1, le=16384)
+    height: int = Field(ge=1, le=16384)
+
+    @classmethod
+    def from_vertical_fov(cls, width: int, height: int, vfov_deg: float = 60.0) -> "Intrinsics":
+        """Square pixels, principal point at the image centre, ``vfov_deg`` across the height."""
+        f = (height / 2.0) / math.tan(math.radians(vfov_deg) / 2.0)
+        return cls(fx=f, fy=f, cx=width / 2.0, cy=height / 2.0, width=width, height=height)
+
+    def scaled(self, factor: float) -> "Intrinsics":
+        """The same camera at ``factor`` times the resolution (e.g. 0.25 for planning renders)."""
+        width = max(1, round(self.width * factor))
+        height = max(1, round(self.height * factor))
+        sx, sy = width / self.width, height / self.height
+        return Intrinsics(fx=self.fx * sx, fy=self.fy * sy, cx=self.cx * sx, cy=self.cy * sy, width=width, height=height)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def vertical_fov(self) -> float:
+        return 2.0 * math.atan(self.height / (2.0 * self.fy))
+
+    @property
+    def horizontal_fov(self) -> float:
+        return 2.0 * math.atan(self.width / (2.0 * self.fx))
+
+
+class Box(BaseModel):
+    """Axis-aligned box in world metres."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    min: tuple[float, float, float]
+    max: tuple[float, float, float]
+
+    @model_validator(mode="after")
+    def _ordered(self) -> "Box":
+        lo, hi = np.asarray(self.min), np.asarray(self.max)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError("box corners must be finite")
+        if not np.all(hi > lo):
+            raise ValueError(f"box max {self.max} must exceed min {self.min} on every axis")
+        return self
+
+    @property
+    def extent(self) -> np.ndarray:
+        return np.asarray(self.max) - np.asarray(self.min)
+
+    @property
+    def center(self) -> np.ndarray:
+        return (np.asarray(self.max) + np.asarray(self.min)) / 2.0
+
+    def contains(self, points: np.ndarray, margin: float = 1e-9) -> np.ndarray:
+        """Boolean mask of the ``[..., 3]`` points inside the box (borders included)."""
+        p = np.asarray(points)
+        return np.all((p >= np.asarray(self.min) - margin) & (p <= np.asarray(self.max) + margin), axis=-1)
+
+
+def look_direction(elevation: float, azimuth: float) -> np.ndarray:
+    """Unit optical axis in the world for an elevation and azimuth (radians)."""
+    ce = math.cos(elevation)
+    return np.array([ce * math.cos(azimuth), ce * math.sin(azimuth), math.sin(elevation)])
+
+
+def pose_from_angles(position: Any, elevation: float, azimuth: float) -> np.ndarray:
+    """Camera-to-world pose at ``position`` looking along (elevation, azimuth), no roll.
+
+    The camera +X axis stays horizontal (right of the view direction) and +Y points downwards, as
+    for a level OpenCV camera; |elevation| must stay below 90 degrees.
+    """
+    z = look_direction(elevation, azimuth)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    norm = np.linalg.norm(x)
+    if norm < 1e-9:
+        raise ValueError("elevation of +-90 degrees has no defined heading")
+    x /= norm
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = x, y, z
+    T[:3, 3] = np.asarray(position, dtype=np.float64)
+    return T
+
+
+def angles_from_pose(T_wc: np.ndarray) -> tuple[float, float]:
+    """(elevation, azimuth) of the optical axis of ``T_wc``, radians; azimuth in [0, 2*pi)."""
+    z = np.asarray(T_wc, dtype=np.float64)[:3, 2]
+    elevation = math.asin(max(-1.0, min(1.0, z[2] / np.linalg.norm(z))))
+    azimuth = math.atan2(z[1], z[0]) % (2.0 * math.pi)
+    return elevation, azimuth
+
+
+def depth_to_points(
+    depth: np.ndarray, intrinsics: "Intrinsics", T_wc: np.ndarray, max_range: float = math.inf, stride: int = 1
+) -> np.ndarray:
+    """Back-project a z-depth image to world points, shape [M, 3] float32.
+
+    Pixels with depth 0, NaN, +inf or beyond ``max_range`` (z-depth, metres) give no point.
+    ``stride`` keeps every n-th pixel along both axes (a cheap, deterministic subsample).
+    """
+    d = np.asarray(depth, dtype=np.float32)[::stride, ::stride]
+    v, u = np.nonzero(np.isfinite(d) & (d > 0) & (d <= max_range))
+    z = d[v, u].astype(np.float64)
+    u = u * stride + 0.5  # pixel centres: pixel (0, 0) spans [0, 1) x [0, 1)
+    v = v * stride + 0.5
+    cam = np.stack([(u - intrinsics.cx) / intrinsics.fx * z, (v - intrinsics.cy) / intrinsics.fy * z, z], axis=-1)
+    T = np.asarray(T_wc, dtype=np.float64)
+    return (cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+
+def pixel_rays(intrinsics: "Intrinsics") -> np.ndarray:
+    """Camera-frame ray directions through every pixel centre, shape [H, W, 3], scaled so z = 1.
+
+    Multiplying by a z-depth gives the camera-frame point; this is the convention shared by the
+    simulator's sensor and the planner's back-projection.
+    """
+    u = np.arange(intrinsics.width) + 0.5
+    v = np.arange(intrinsics.height) + 0.5
+    uu, vv = np.meshgrid(u, v)
+    return np.stack([(uu - intrinsics.cx) / intrinsics.fx, (vv - intrinsics.cy) / intrinsics.fy, np.ones_like(uu)], -1)

@@ -1,0 +1,309 @@
+"""Request and reply bodies of every procedure (DESIGN §4-5), validated at both ends.
+
+Every request carries ``protocol_version``; the daemon refuses one that differs from its own.
+Models forbid unknown fields so that a misspelt option is an error, not a silent default.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import Enum
+from typing import Any, Optional
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic_core import PydanticCustomError
+
+from .action_space import ActionSpace
+from .geometry import Box, Intrinsics, NDArray, PoseMatrix
+from .version import PROTOCOL_VERSION
+
+MAX_DEPTH_PIXELS = 4096 * 2048
+"""Largest depth frame accepted (8.4 MP); a bigger one is ``resource_exhausted``."""
+
+DEFAULT_SENSOR_INTRINSICS = Intrinsics.from_vertical_fov(456, 256, 60.0)
+"""The simulator's depth camera: 456x256 pixels, 60 degrees vertical field of view."""
+
+
+class WireModel(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+
+class Request(WireModel):
+    protocol_version: int = PROTOCOL_VERSION
+
+
+class Reply(WireModel):
+    protocol_version: int = PROTOCOL_VERSION
+
+
+# ---------------------------------------------------------------- sessions
+
+
+class PlanParams(WireModel):
+    """Search parameters; per session, and overridable per plan call."""
+
+    beam_width: int = Field(default=10, ge=1, le=256, description="N_b: beams kept after each depth")
+    horizon: int = Field(default=10, ge=1, le=200, description="N_d: look-ahead steps of a trajectory")
+    execute_steps: int = Field(default=1, ge=1, le=200, description="N_f: steps the robot should execute before replanning")
+
+    @model_validator(mode="after")
+    def _execute_within_horizon(self) -> "PlanParams":
+        if self.execute_steps > self.horizon:
+            raise ValueError(f"execute_steps ({self.execute_steps}) cannot exceed horizon ({self.horizon})")
+        return self
+
+
+class SessionSpec(WireModel):
+    """Everything fixed when a session is created."""
+
+    bounds: Box = Field(description="axis-aligned box of the scene to reconstruct, world metres")
+    action_space: ActionSpace
+    sensor_intrinsics: Intrinsics = Field(
+        default=DEFAULT_SENSOR_INTRINSICS, description="intrinsics of observed frames unless a frame gives its own"
+    )
+    planning_intrinsics: Optional[Intrinsics] = Field(
+        default=None, description="intrinsics of planning renders; default: the sensor's at 1/4 resolution"
+    )
+    sensor_range: float = Field(default=40.0, gt=0.0, description="depth beyond this is ignored, metres")
+    strategy: str = Field(default="random", min_length=1, max_length=64)
+    params: PlanParams = Field(default_factory=PlanParams)
+    seed: int = Field(default=0, ge=0, lt=2**63)
+    map_voxel_size: Optional[float] = Field(
+        default=None, gt=0.0, description="surface-map voxel edge, metres; default: mean bounds extent / 256"
+    )
+    label: str = Field(default="", max_length=256, description="free text shown by list_sessions")
+
+    @property
+    def planning_camera(self) -> Intrinsics:
+        return self.planning_intrinsics or self.sensor_intrinsics.scaled(0.25)
+
+    @property
+    def voxel_size(self) -> float:
+        return self.map_voxel_size or float(np.mean(self.bounds.extent)) / 256.0
+
+
+class SessionInfo(WireModel):
+    session_id: str
+    strategy: str
+    label: str
+    n_frames: int
+    n_plans: int
+    created_at: float = Field(description="UNIX time, seconds")
+
+
+class HealthRequest(Request):
+    pass
+
+
+class HealthReply(Reply):
+    status: str = "ok"
+    planner: str
+    version: str
+    device: str
+    n_sessions: int
+    uptime_s: float
+    strategies: list[str]
+
+
+class CreateSessionRequest(Request):
+    spec: SessionSpec
+    session_id: Optional[str] = Field(default=None, description="optional id chosen by the client; one is generated otherwise")
+
+
+class CreateSessionReply(Reply):
+    session_id: str
+    spec: SessionSpec
+
+
+class ListSessionsRequest(Request):
+    pass
+
+
+class ListSessionsReply(Reply):
+    sessions: list[SessionInfo]
+
+
+# ---------------------------------------------------------------- observe
+
+
+class ObserveRequest(Request):
+    """One posed depth frame. ``depth`` is float32 metres of z-depth, or uint16 with ``depth_scale``
+    metres per unit (0.001 for millimetres). 0, NaN and +inf mean no return; negative is invalid."""
+
+    seq: int = Field(ge=0, lt=2**63, description="client sequence number; a repeated seq is acknowledged, not integrated twice")
+    depth: NDArray
+    pose: PoseMatrix = Field(description="camera-to-world 4x4 (OpenCV camera axes), float64")
+    depth_scale: Optional[float] = Field(default=None, gt=0.0, allow_inf_nan=False)
+    intrinsics: Optional[Intrinsics] = Field(default=None, description="default: the session's sensor_intrinsics")
+    timestamp: Optional[float] = Field(default=None, allow_inf_nan=False)
+
+    @field_validator("depth")
+    @classmethod
+    def _check_depth(cls, depth: np.ndarray) -> np.ndarray:
+        if depth.ndim != 2:
+            raise ValueError(f"depth must be a 2-D (height, width) image, got shape {list(depth.shape)}")
+        if depth.size > MAX_DEPTH_PIXELS:
+            raise PydanticCustomError(
+                "resource_exhausted",
+                "depth image of {pixels} pixels exceeds the limit of {limit}",
+                {"pixels": int(depth.size), "limit": MAX_DEPTH_PIXELS},
+            )
+        if depth.dtype == np.float32:
+            if np.any(depth < 0) or np.any(np.isneginf(depth)):
+                raise ValueError("depth holds negative values; use 0, NaN or +inf for no return")
+        elif depth.dtype != np.uint16:
+            raise ValueError(f"depth dtype must be float32 (metres) or uint16 (with depth_scale), got {depth.dtype}")
+        return depth
+
+    @model_validator(mode="after")
+    def _check_scale(self) -> "ObserveRequest":
+        if self.depth.dtype == np.uint16 and self.depth_scale is None:
+            raise ValueError("uint16 depth needs depth_scale (metres per unit, e.g. 0.001 for millimetres)")
+        if self.depth.dtype == np.float32 and self.depth_scale is not None:
+            raise ValueError("depth_scale applies to uint16 depth only; float32 depth is already in metres")
+        if self.intrinsics is not None:
+            check_depth_shape(self.depth, self.intrinsics)
+        return self
+
+    def depth_metres(self) -> np.ndarray:
+        """Depth as float32 metres; invalid pixels (0 or NaN) are 0, no-return within range is +inf."""
+        if self.depth.dtype == np.uint16:
+            return self.depth.astype(np.float32) * np.float32(self.depth_scale)
+        return np.nan_to_num(self.depth, nan=0.0, posinf=np.inf)
+
+
+def check_depth_shape(depth: np.ndarray, intrinsics: Intrinsics) -> None:
+    expected = (intrinsics.height, intrinsics.width)
+    if tuple(depth.shape) != expected:
+        raise ValueError(
+            f"depth shape {list(depth.shape)} does not match intrinsics (height, width) = {list(expected)}"
+        )
+
+
+class ObserveReply(Reply):
+    seq: int
+    integrated: bool = Field(description="false when this seq had been integrated before")
+    n_valid_pixels: int
+    n_points_added: int
+    n_map_points: int
+    n_frames: int
+
+
+# ---------------------------------------------------------------- plan
+
+
+class PlanStatus(str, Enum):
+    OK = "ok"
+    NO_FREE_MOVE = "no_free_move"
+    EXPLORED = "explored"
+
+
+class PlanRequest(Request):
+    beam_width: Optional[int] = Field(default=None, ge=1, le=256)
+    horizon: Optional[int] = Field(default=None, ge=1, le=200)
+    execute_steps: Optional[int] = Field(default=None, ge=1, le=200)
+    return_beams: bool = False
+
+    def overrides(self) -> dict[str, int]:
+        return {k: v for k in ("beam_width", "horizon", "execute_steps") if (v := getattr(self, k)) is not None}
+
+
+class PlanStats(WireModel):
+    time_s: float = Field(description="wall time of the whole plan call inside the planner")
+    stage_times_s: dict[str, float] = Field(default_factory=dict)
+    n_poses_rendered: int = 0
+    n_gaussians: int = 0
+    n_candidates: int = 0
+    n_rejected: int = 0
+
+
+class Beam(WireModel):
+    poses: NDArray
+    actions: list[str]
+    gain: float
+
+
+class PlanResult(Reply):
+    """A trajectory of camera-to-world poses from the current pose (exclusive)."""
+
+    status: PlanStatus
+    reason: str
+    strategy: str
+    poses: NDArray = Field(description="[N, 4, 4] camera-to-world poses, float64")
+    actions: list[str]
+    gains: list[float] = Field(description="expected gain of each step")
+    execute_steps: int
+    plan_index: int
+    stats: PlanStats
+    beams: Optional[list[Beam]] = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "PlanResult":
+        n = len(self.actions)
+        if self.poses.shape != (n, 4, 4):
+            raise ValueError(f"poses shape {list(self.poses.shape)} does not match {n} actions")
+        if len(self.gains) != n:
+            raise ValueError(f"{len(self.gains)} gains for {n} actions")
+        return self
+
+    @property
+    def total_gain(self) -> float:
+        return float(math.fsum(self.gains))
+
+
+# ---------------------------------------------------------------- state / reset / close
+
+
+class StateRequest(Request):
+    include_points: bool = Field(default=False, description="also return (a subsample of) the surface map")
+    max_points: int = Field(default=200_000, ge=1, le=5_000_000)
+
+
+class StateReply(Reply):
+    session_id: str
+    spec: SessionSpec
+    n_frames: int
+    n_plans: int
+    last_seq: Optional[int]
+    n_map_points: int
+    current_pose: Optional[NDArray] = None
+    map_points: Optional[NDArray] = Field(default=None, description="[M, 3] float32, when requested")
+
+
+class ResetRequest(Request):
+    pass
+
+
+class ResetReply(Reply):
+    session_id: str
+
+
+class CloseRequest(Request):
+    pass
+
+
+class CloseReply(Reply):
+    session_id: str
+    n_frames: int
+
+
+PROCEDURES: dict[str, tuple[type[Request], type[Reply]]] = {
+    "health": (HealthRequest, HealthReply),
+    "create_session": (CreateSessionRequest, CreateSessionReply),
+    "list_sessions": (ListSessionsRequest, ListSessionsReply),
+    "observe": (ObserveRequest, ObserveReply),
+    "plan": (PlanRequest, PlanResult),
+    "state": (StateRequest, StateReply),
+    "reset": (ResetRequest, ResetReply),
+    "close": (CloseRequest, CloseReply),
+}
+"""Procedure name -> (request model, reply model)."""
+
+
+def error_details(exc: Any) -> list[dict[str, Any]]:
+    """Compact, msgpack-safe list of pydantic validation errors: where, what, and the message."""
+    out = []
+    for err in exc.errors(include_url=False, include_input=False):
+        out.append({"loc": ".".join(str(p) for p in err["loc"]), "type": err["type"], "msg": err["msg"]})
+    return out
