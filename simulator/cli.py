@@ -1,0 +1,146 @@
+"""``magician-sim``: play the robot in a ray-cast scene against a running planner daemon."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from magician.schemas.keys import check_name
+
+log = logging.getLogger("magician.simulator")
+
+
+def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
+    """Arguments shared by ``magician-sim run`` and ``magician demo``."""
+    parser.add_argument("--scene", default="castle",
+                        help="built-in scene name (castle) or the path of any OBJ/GLB/PLY/STL mesh (default: %(default)s)")
+    parser.add_argument("--up-axis", choices=("z", "y"), default="z",
+                        help="up axis of a mesh file; many OBJ and all glTF files are Y-up (default: %(default)s)")
+    parser.add_argument("--spec", default=None,
+                        help="scene spec JSON (bounds, camera box, grid, starts); generated when absent")
+    parser.add_argument("--strategy", default="random", help="planner strategy for the session (default: %(default)s)")
+    parser.add_argument("--steps", type=int, default=steps, help="moves in the episode (default: %(default)s)")
+    parser.add_argument("--start", type=int, default=0, help="index of the scene's start pose (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the scene and of the session (default: %(default)s)")
+    parser.add_argument("--horizon", type=int, default=None, help="plan look-ahead N_d (default: the planner's)")
+    parser.add_argument("--beam-width", type=int, default=None, help="beam width N_b (default: the planner's)")
+    parser.add_argument("--execute-steps", type=int, default=None, help="moves executed per plan N_f (default: 1)")
+    parser.add_argument("--plan-timeout", type=float, default=120.0, help="seconds to wait for one plan (default: %(default)s)")
+    parser.add_argument("--cache-dir", default=None, help="ground-truth cache folder (default: ~/.cache/magician)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="magician-sim",
+        description="Ray-cast robot simulator for the MAGICIAN planner service. It renders depth from a "
+        "mesh with Embree, streams posed frames to a planner daemon over Zenoh, executes the planned "
+        "moves that do not collide with the true mesh, and scores coverage of the visible surface.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run one closed-loop episode against a daemon",
+                         description="Run one closed-loop episode and write result.json and episode.png.")
+    add_episode_arguments(run, steps=100)
+    run.add_argument("--connect", default="tcp/127.0.0.1:7447", help="daemon endpoint (default: %(default)s)")
+    run.add_argument("--planner", default="default", help="planner name of the daemon (default: %(default)s)")
+    run.add_argument("--out", default="runs/episode", help="output folder (default: %(default)s)")
+    run.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the daemon (default: %(default)s)")
+
+    spec = sub.add_parser("spec", help="write the scene spec of a scene (edit it, pass it back with --spec)")
+    spec.add_argument("--scene", default="castle")
+    spec.add_argument("--up-axis", choices=("z", "y"), default="z")
+    spec.add_argument("--seed", type=int, default=0)
+    spec.add_argument("--out", default=None, help="JSON file to write (default: print)")
+    for p in (run, spec):
+        p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+    return parser
+
+
+def prepare_scene(args):
+    """Load the scene and its visible-surface ground truth (computed once, then cached)."""
+    from .ground_truth import visible_surface
+    from .scenes import load_scene
+
+    scene = load_scene(args.scene, up_axis=args.up_axis, seed=args.seed, spec_path=args.spec)
+    if not 0 <= args.start < len(scene.spec.start_indices):
+        raise SystemExit(f"--start {args.start} is out of range: scene {scene.name} has "
+                         f"{len(scene.spec.start_indices)} start poses (0..{len(scene.spec.start_indices) - 1})")
+    gt = visible_surface(scene, cache_dir=args.cache_dir, progress=not args.no_progress)
+    return scene, gt
+
+
+def episode_config(args):
+    from .episode import EpisodeConfig
+
+    return EpisodeConfig(steps=args.steps, start=args.start, strategy=args.strategy, seed=args.seed,
+                         horizon=args.horizon, beam_width=args.beam_width, execute_steps=args.execute_steps,
+                         plan_timeout=args.plan_timeout)
+
+
+def write_outputs(result, scene, out: str | Path) -> tuple[Path, Path]:
+    from .plots import plot_episode
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    result.save(out / "result.json")
+    png = plot_episode(result, scene.mesh, out / "episode.png", bounds=scene.spec.bounds,
+                       camera_box=scene.spec.camera_box)
+    return out / "result.json", png
+
+
+def episode_rows(result, scene) -> list[tuple[str, str]]:
+    import numpy as np
+
+    return [
+        ("scene", f"{scene.name} ({len(scene.mesh.faces)} triangles, hash {scene.hash})"),
+        ("strategy", result.strategy),
+        ("start pose", str(result.start)),
+        ("steps", str(result.steps)),
+        ("final coverage", f"{result.final_coverage:.3f}"),
+        ("AUC", f"{result.auc:.3f}"),
+        ("refused moves", str(result.refused_moves)),
+        ("plan p50 (ms)", f"{1000 * float(np.median(result.plan_times_s)):.1f}" if result.plan_times_s else "-"),
+        ("observe p50 (ms)", f"{1000 * float(np.median(result.observe_times_s)):.1f}"),
+        ("ground-truth points", str(result.n_gt_points)),
+        ("episode wall time (s)", f"{result.wall_time_s:.1f}"),
+    ]
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.command == "spec":
+        from .scenes import load_scene
+
+        scene = load_scene(args.scene, up_axis=args.up_axis, seed=args.seed)
+        if args.out:
+            scene.spec.save(args.out)
+            print(f"wrote {args.out}")
+        else:
+            print(scene.spec.model_dump_json(indent=2))
+        return 0
+
+    from magician.client import PlannerClient, PlannerError
+
+    from .episode import run_episode
+    from .plots import summary_table
+
+    check_name(args.planner)
+    scene, gt = prepare_scene(args)
+    try:
+        with PlannerClient(connect=args.connect, planner=args.planner) as client:
+            client.wait_until_ready(timeout=args.wait)
+            result = run_episode(client, scene, gt, episode_config(args), progress=not args.no_progress)
+    except PlannerError as exc:
+        print(f"magician-sim: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    json_path, png = write_outputs(result, scene, args.out)
+    print(summary_table(episode_rows(result, scene)))
+    print(f"wrote {json_path} and {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
