@@ -21,7 +21,7 @@ from magician.schemas import PlanParams, PlanStatus, SessionSpec, depth_to_point
 from .metrics import CoverageTracker, auc, final_coverage
 from .robot import Robot
 from .scenes import Scene
-from .sensor import DepthSensor
+from .sensor import DepthSensor, RayCaster
 
 
 @dataclass
@@ -99,8 +99,9 @@ def run_episode(
 
     t_begin = time.perf_counter()
     spec = scene.spec
-    sensor = DepthSensor(scene.mesh, max_range=spec.sensor_range)
-    robot = Robot(scene.mesh)
+    caster = RayCaster(scene.mesh)  # one BVH shared by the sensor and the robot's safety layer
+    sensor = DepthSensor(scene.mesh, max_range=spec.sensor_range, caster=caster)
+    robot = Robot(scene.mesh, clearance=spec.robot_clearance, caster=caster)
     tracker = CoverageTracker(gt_points, spec.coverage_epsilon)
     session_spec = session_spec_for(scene, config, sensor)
 

@@ -1,0 +1,332 @@
+"""Python SDK of the MAGICIAN planner service: connect, open sessions, send frames, ask for plans.
+
+Needs only numpy, pydantic, msgpack and eclipse-zenoh (no torch). Requests are validated locally with
+the same models the planner uses, so a malformed request raises :class:`InvalidArgument` before it is
+sent; replies are validated into the reply models.
+
+>>> with PlannerClient("tcp/127.0.0.1:7447") as client:
+...     client.wait_until_ready()
+...     with client.create_session(spec) as session:
+...         session.observe(depth, pose)
+...         plan = session.plan(timeout=60.0)
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from typing import Any, Sequence, TypeVar
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from magician.schemas import (
+    CloseReply,
+    CloseRequest,
+    CreateSessionReply,
+    CreateSessionRequest,
+    ErrorBody,
+    ErrorCode,
+    HealthReply,
+    HealthRequest,
+    Intrinsics,
+    ListSessionsReply,
+    ListSessionsRequest,
+    ObserveReply,
+    ObserveRequest,
+    PlanParams,
+    PlanRequest,
+    PlanResult,
+    ResetReply,
+    ResetRequest,
+    SessionInfo,
+    SessionSpec,
+    StateReply,
+    StateRequest,
+    alive_key,
+    check_depth_shape,
+    error_details,
+    pack,
+    procedure_key,
+    session_key,
+    unpack,
+)
+from magician.schemas.codec import CodecError
+from magician.schemas.keys import check_name
+
+from .errors import InvalidArgument, PlannerError, PlannerTimeout, PlannerUnavailable, SessionNotFound, error_from_body
+
+DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
+ENCODING = "application/msgpack"
+R = TypeVar("R", bound=BaseModel)
+
+
+def default_zenoh_config(connect: str | Sequence[str], mode: str = "peer") -> zenoh.Config:
+    """Client-side Zenoh config: explicit endpoints, no multicast scouting, no shared memory (it can
+    silently drop queries, zenoh#2628); in peer mode listen on loopback only, not on every NIC.
+    Reconnection is retried every 0.25-1 s (Zenoh's default backs off to 4 s) so that a restarted
+    planner is found again quickly."""
+    endpoints = [connect] if isinstance(connect, str) else list(connect)
+    config: dict[str, Any] = {
+        "mode": mode,
+        "connect": {"endpoints": endpoints, "retry": {"period_init_ms": 250, "period_max_ms": 1000}},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"shared_memory": {"enabled": False}},
+    }
+    if mode == "peer":
+        config["listen"] = {"endpoints": ["tcp/127.0.0.1:0"]}
+    return zenoh.Config.from_json5(json.dumps(config))
+
+
+class PlannerClient:
+    """Connection to one planner daemon (by name) over Zenoh.
+
+    Parameters
+    ----------
+    connect: endpoint(s) of the daemon, e.g. ``tcp/10.0.0.5:7447``.
+    planner: the daemon's ``--planner`` name.
+    timeout: default timeout of every call, seconds (plans on a CPU can need more: pass ``timeout=``).
+    mode: Zenoh mode, ``peer`` (listens on loopback only) or ``client`` (does not listen).
+    zenoh_config: a Zenoh JSON5 config file (or a ``zenoh.Config``) that replaces the defaults
+        entirely; ``connect`` and ``mode`` are then ignored.
+    """
+
+    def __init__(
+        self,
+        connect: str | Sequence[str] = DEFAULT_CONNECT,
+        planner: str = "default",
+        timeout: float = 10.0,
+        mode: str = "peer",
+        zenoh_config: str | os.PathLike | zenoh.Config | None = None,
+    ):
+        self.planner = check_name(planner)
+        self.timeout = float(timeout)
+        self.connect = connect
+        if isinstance(zenoh_config, zenoh.Config):
+            config = zenoh_config
+        elif zenoh_config is not None:
+            config = zenoh.Config.from_file(os.fspath(zenoh_config))
+        else:
+            config = default_zenoh_config(connect, mode)
+        try:
+            self._zenoh = zenoh.open(config)
+        except zenoh.ZError as exc:  # client mode with nobody listening
+            raise PlannerUnavailable(f"cannot reach a Zenoh peer at {connect}: {exc}") from exc
+        self._closed = False
+        self._alive_tokens: set[str] = set()
+        self._ready = threading.Event()
+        try:
+            self._liveliness = self._zenoh.liveliness().declare_subscriber(alive_key(self.planner), history=True)
+        except BaseException:
+            self._zenoh.close()
+            raise
+        threading.Thread(target=self._watch_liveliness, name="magician-liveliness", daemon=True).start()
+
+    # ------------------------------------------------------------------ connection
+
+    @property
+    def zenoh_session(self) -> zenoh.Session:
+        """The underlying Zenoh session (e.g. to subscribe to the planner's status key)."""
+        return self._zenoh
+
+    @property
+    def is_ready(self) -> bool:
+        """Whether the planner's liveliness token is currently seen (it is declared once it serves)."""
+        return self._ready.is_set()
+
+    def _watch_liveliness(self) -> None:
+        for sample in self._liveliness:  # ends when the subscriber or the session goes
+            key = str(sample.key_expr)
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive_tokens.add(key)
+            else:
+                self._alive_tokens.discard(key)
+            (self._ready.set if self._alive_tokens else self._ready.clear)()
+
+    def wait_until_ready(self, timeout: float = 30.0) -> None:
+        """Block until the planner announces itself; raise :class:`PlannerUnavailable` after ``timeout`` s."""
+        if not self._ready.wait(timeout):
+            raise PlannerUnavailable(
+                f"planner {self.planner!r} did not announce itself ({alive_key(self.planner)}) within {timeout} s; "
+                f"is magician-service --planner {self.planner} running and reachable at {self.connect}?"
+            )
+
+    def close(self) -> None:
+        """Close the Zenoh session (mandatory: use the client as a context manager). Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._liveliness.undeclare()
+        finally:
+            self._zenoh.close()
+
+    def __enter__(self) -> "PlannerClient":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ planner procedures
+
+    def health(self, timeout: float | None = None) -> HealthReply:
+        return self._call("health", HealthRequest(), HealthReply, timeout=timeout)
+
+    def create_session(self, spec: SessionSpec, session_id: str | None = None, timeout: float | None = None) -> "Session":
+        """Open a session; ``session_id`` is generated by the planner unless given."""
+        request = _request(CreateSessionRequest, "create_session", spec=spec, session_id=session_id)
+        reply = self._call("create_session", request, CreateSessionReply, timeout=timeout)
+        return Session(self, reply.session_id, reply.spec)
+
+    def list_sessions(self, timeout: float | None = None) -> list[SessionInfo]:
+        return self._call("list_sessions", ListSessionsRequest(), ListSessionsReply, timeout=timeout).sessions
+
+    def session(self, session_id: str, timeout: float | None = None) -> "Session":
+        """Attach to an existing session (e.g. after a client restart); raises :class:`SessionNotFound`."""
+        state = self._call("state", StateRequest(), StateReply, session_id=session_id, timeout=timeout)
+        next_seq = 0 if state.last_seq is None else state.last_seq + 1
+        return Session(self, session_id, state.spec, next_seq=next_seq)
+
+    # ------------------------------------------------------------------ transport
+
+    def _call(
+        self,
+        procedure: str,
+        request: BaseModel,
+        reply_model: type[R],
+        session_id: str | None = None,
+        timeout: float | None = None,
+    ) -> R:
+        """One query, with the three failure shapes of Zenoh mapped to exceptions: no reply at all
+        (:class:`PlannerUnavailable`), ``b"Timeout"`` (:class:`PlannerTimeout`), an error body."""
+        if session_id is None:
+            key = procedure_key(self.planner, procedure)
+        else:
+            key = session_key(self.planner, session_id, procedure)
+        timeout = self.timeout if timeout is None else float(timeout)
+        for reply in self._zenoh.get(key, payload=pack(request), encoding=ENCODING, timeout=timeout):
+            if reply.ok is not None:
+                return _reply(reply_model, reply.ok.payload.to_bytes(), procedure)
+            raw = reply.err.payload.to_bytes()
+            if raw == b"Timeout":
+                raise PlannerTimeout(f"{procedure}: planner {self.planner!r} did not answer within {timeout} s")
+            raise _error(raw, procedure)
+        raise PlannerUnavailable(
+            f"{procedure}: no reply on {key}: planner {self.planner!r} is not reachable at {self.connect} "
+            "(not started, not connected yet, or it died during the call)"
+        )
+
+
+class Session:
+    """One exploration session on the planner. Use it as a context manager to close it on exit."""
+
+    def __init__(self, client: PlannerClient, session_id: str, spec: SessionSpec, next_seq: int = 0):
+        self.client = client
+        self.id = session_id
+        self.spec = spec
+        self.next_seq = next_seq
+        """seq given to the next frame sent without one. Every call consumes one, so a frame that
+        timed out is never confused with the next; to retry a frame, pass its seq explicitly."""
+
+    def __repr__(self) -> str:
+        return f"Session({self.id!r}, strategy={self.spec.strategy!r})"
+
+    def _call(self, procedure: str, request: BaseModel, reply_model: type[R], timeout: float | None) -> R:
+        return self.client._call(procedure, request, reply_model, session_id=self.id, timeout=timeout)
+
+    def observe(
+        self,
+        depth: np.ndarray,
+        pose: np.ndarray,
+        intrinsics: Intrinsics | None = None,
+        seq: int | None = None,
+        depth_scale: float | None = None,
+        timeout: float | None = None,
+        timestamp: float | None = None,
+    ) -> ObserveReply:
+        """Send one posed depth frame.
+
+        ``depth``: [H, W] z-depth, float metres (other float dtypes are converted to float32) or
+        uint16 with ``depth_scale`` metres per unit. ``pose``: [4, 4] camera-to-world (OpenCV axes).
+        ``intrinsics``: default the session's ``sensor_intrinsics``.
+        """
+        depth = np.asarray(depth)
+        if np.issubdtype(depth.dtype, np.floating) and depth.dtype != np.float32:
+            depth = depth.astype(np.float32)
+        if seq is None:
+            seq = self.next_seq
+        self.next_seq = max(self.next_seq, seq + 1)
+        request = _request(
+            ObserveRequest, "observe",
+            seq=seq, depth=depth, pose=np.asarray(pose, dtype=np.float64),
+            depth_scale=depth_scale, intrinsics=intrinsics, timestamp=timestamp,
+        )
+        try:
+            check_depth_shape(request.depth, intrinsics or self.spec.sensor_intrinsics)
+        except ValueError as exc:
+            raise InvalidArgument(f"invalid observe request (not sent): {exc}", code=ErrorCode.INVALID_ARGUMENT) from None
+        return self._call("observe", request, ObserveReply, timeout)
+
+    def plan(self, timeout: float | None = None, **overrides: Any) -> PlanResult:
+        """Ask for a trajectory from the current pose; ``overrides``: beam_width, horizon,
+        execute_steps, return_beams."""
+        request = _request(PlanRequest, "plan", **overrides)
+        _request(PlanParams, "plan", **{**self.spec.params.model_dump(), **request.overrides()})  # as the planner will
+        return self._call("plan", request, PlanResult, timeout)
+
+    def state(self, include_points: bool = False, timeout: float | None = None, max_points: int | None = None) -> StateReply:
+        fields: dict[str, Any] = {"include_points": include_points}
+        if max_points is not None:
+            fields["max_points"] = max_points
+        return self._call("state", _request(StateRequest, "state", **fields), StateReply, timeout)
+
+    def reset(self, timeout: float | None = None) -> ResetReply:
+        """Forget every frame and plan of the session (the spec stays)."""
+        return self._call("reset", ResetRequest(), ResetReply, timeout)
+
+    def close(self, timeout: float | None = None) -> CloseReply:
+        return self._call("close", CloseRequest(), CloseReply, timeout)
+
+    def __enter__(self) -> "Session":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        try:
+            self.close()
+        except SessionNotFound:
+            pass
+
+
+def _request(model: type[R], procedure: str, **fields: Any) -> R:
+    """Build a request, raising the planner's error for it locally if it is invalid."""
+    try:
+        return model(**fields)
+    except ValidationError as exc:
+        errors = error_details(exc)
+        exhausted = any(e["type"] == "resource_exhausted" for e in errors)
+        summary = "; ".join(f"{e['loc'] or '<body>'}: {e['msg'].removeprefix('Value error, ')}" for e in errors)
+        body = ErrorBody(
+            code=ErrorCode.RESOURCE_EXHAUSTED if exhausted else ErrorCode.INVALID_ARGUMENT,
+            message=f"invalid {procedure} request (not sent): {summary}",
+            details={"errors": errors},
+        )
+        raise error_from_body(body) from None
+
+
+def _reply(model: type[R], raw: bytes, procedure: str) -> R:
+    try:
+        return model.model_validate(unpack(raw))
+    except (CodecError, ValidationError) as exc:
+        raise PlannerError(
+            f"{procedure}: the planner's reply is not a valid {model.__name__}: {exc}", code=ErrorCode.INTERNAL
+        ) from None
+
+
+def _error(raw: bytes, procedure: str) -> PlannerError:
+    try:
+        body = ErrorBody.model_validate(unpack(raw))
+    except (CodecError, ValidationError):
+        return PlannerError(f"{procedure}: the planner replied with an unreadable error: {raw[:200]!r}")
+    return error_from_body(body)

@@ -1,0 +1,71 @@
+"""``magician-service``: run the MAGICIAN planner daemon."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+import zenoh
+
+from .device import DEVICE_CHOICES, DeviceUnavailable
+from .server import ServiceConfig, run_server
+
+_FIELDS = ServiceConfig.model_fields
+
+
+def _help(name: str) -> str:
+    field = _FIELDS[name]
+    default = field.get_default(call_default_factory=True)
+    return field.description + ("" if default in (None, []) else f" (default: {default})")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="magician-service",
+        description="MAGICIAN active-mapping planner served over Zenoh. Clients (magician.client) connect "
+        "to one of the --listen endpoints and address this daemon by its --planner name.",
+        epilog="Logs go to stderr. Stop with SIGINT or SIGTERM (exit code 0).",
+    )
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=_help("listen"))
+    parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help=_help("connect"))
+    parser.add_argument("--planner", default=_FIELDS["planner"].default, metavar="NAME", help=_help("planner"))
+    parser.add_argument("--device", default=_FIELDS["device"].default, choices=DEVICE_CHOICES, help=_help("device"))
+    parser.add_argument("--zenoh-config", metavar="FILE", help=_help("zenoh_config"))
+    parser.add_argument("--max-sessions", type=int, default=_FIELDS["max_sessions"].default, metavar="N", help=_help("max_sessions"))
+    parser.add_argument(
+        "--log-level", default=_FIELDS["log_level"].default,
+        choices=("debug", "info", "warning", "error"), help=_help("log_level"),
+    )
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = ServiceConfig(**vars(args))
+    except ValueError as exc:  # pydantic ValidationError
+        parser.error(str(exc))
+    logging.basicConfig(
+        stream=sys.stderr, level=config.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    zenoh.try_init_log_from_env()  # only when RUST_LOG is set; zenoh writes those logs to stdout
+
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    try:
+        return run_server(config, stop=stop)
+    except DeviceUnavailable as exc:
+        print(f"magician-service: error: {exc}", file=sys.stderr)
+        return 2
+    except zenoh.ZError as exc:
+        print(f"magician-service: error: zenoh could not start: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

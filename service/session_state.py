@@ -1,0 +1,141 @@
+"""The state of one planning session: everything a strategy may read, owned by one object.
+
+A session is one exploration of one scene by one robot (DESIGN §5). ``integrate`` computes a frame's
+contribution completely before it changes anything, so a failing frame leaves the session as it was.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+import torch
+
+from magician.schemas import (
+    ErrorCode,
+    ObserveReply,
+    ObserveRequest,
+    PlanParams,
+    PlanResult,
+    SessionSpec,
+    check_depth_shape,
+    depth_to_points,
+)
+
+from .errors import ServiceError
+from .strategies import STRATEGIES
+from .surface_map import SurfaceMap
+
+MAX_POINTS_PER_VOXEL = 4
+MAX_MAP_POINTS = 4_000_000
+"""Cap of a session's surface map (48 MB of float32 points); further points are dropped."""
+MAX_REMEMBERED_SEQS = 65_536
+"""Sequence numbers remembered for retry detection. A retry of a frame more than this many frames
+old would be integrated again; clients retry within seconds, so this never happens in practice."""
+
+
+class SessionState:
+    """Surface map, camera history, counters and the seeded random generator of one session."""
+
+    def __init__(self, session_id: str, spec: SessionSpec, device: torch.device):
+        voxel_size = spec.voxel_size
+        max_cells = float(np.max(spec.bounds.extent)) / voxel_size
+        if max_cells >= 2**20:
+            raise ServiceError(
+                ErrorCode.INVALID_ARGUMENT,
+                f"map_voxel_size {voxel_size} m is too small for bounds of extent {spec.bounds.extent.tolist()} m: "
+                f"{max_cells:.0f} voxels along an axis, at most {2**20 - 1} allowed",
+            )
+        self.session_id = session_id
+        self.spec = spec
+        self.device = device
+        self.created_at = time.time()
+        self.map = SurfaceMap(
+            voxel_size, MAX_POINTS_PER_VOXEL, device, origin=spec.bounds.min, max_points=MAX_MAP_POINTS
+        )
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every frame and plan; the random generator restarts from ``spec.seed``."""
+        self.map.clear()
+        self.camera_poses: list[np.ndarray] = []  # [4, 4] float64 camera-to-world, one per frame
+        self.last_seq: int | None = None
+        self._recent_seqs: set[int] = set()
+        self._recent_order: deque[int] = deque()
+        self.n_plans = 0
+        self.rng = np.random.default_rng(self.spec.seed)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.camera_poses)
+
+    @property
+    def current_pose(self) -> np.ndarray | None:
+        """Camera-to-world pose of the last integrated frame, or ``None`` before any."""
+        return self.camera_poses[-1] if self.camera_poses else None
+
+    def integrate(self, request: ObserveRequest) -> ObserveReply:
+        """Back-project one posed depth frame into the surface map.
+
+        A ``seq`` seen before is acknowledged (``integrated=False``) without touching the state.
+        """
+        if request.seq in self._recent_seqs:
+            return self._observe_reply(request.seq, integrated=False, n_valid=0, n_added=0)
+        intrinsics = request.intrinsics or self.spec.sensor_intrinsics
+        depth = request.depth_metres()
+        try:
+            check_depth_shape(depth, intrinsics)
+        except ValueError as exc:
+            source = "the request's intrinsics" if request.intrinsics else "the session's sensor_intrinsics"
+            raise ServiceError(ErrorCode.INVALID_ARGUMENT, f"depth: {exc} (from {source})") from None
+        points = depth_to_points(depth, intrinsics, request.pose, max_range=self.spec.sensor_range)
+        inside = points[self.spec.bounds.contains(points)]
+        # Commit: the map add is itself all-or-nothing, the rest cannot fail.
+        n_added = self.map.add(torch.from_numpy(inside).to(self.device))
+        self.camera_poses.append(np.array(request.pose, dtype=np.float64))
+        self.last_seq = request.seq
+        self._remember_seq(request.seq)
+        return self._observe_reply(request.seq, integrated=True, n_valid=int(points.shape[0]), n_added=n_added)
+
+    def _remember_seq(self, seq: int) -> None:
+        self._recent_seqs.add(seq)
+        self._recent_order.append(seq)
+        if len(self._recent_order) > MAX_REMEMBERED_SEQS:
+            self._recent_seqs.discard(self._recent_order.popleft())
+
+    def _observe_reply(self, seq: int, integrated: bool, n_valid: int, n_added: int) -> ObserveReply:
+        return ObserveReply(
+            seq=seq,
+            integrated=integrated,
+            n_valid_pixels=n_valid,
+            n_points_added=n_added,
+            n_map_points=len(self.map),
+            n_frames=self.n_frames,
+        )
+
+    def plan(self, params: PlanParams, return_beams: bool = False) -> PlanResult:
+        """Ask the session's strategy for a trajectory from the current pose.
+
+        If the strategy fails, the random generator is rewound so the session is as it was.
+        """
+        if self.current_pose is None:
+            raise ServiceError(
+                ErrorCode.FAILED_PRECONDITION, "plan needs at least one observe: the current pose is unknown"
+            )
+        rng_state = self.rng.bit_generator.state
+        try:
+            result = STRATEGIES[self.spec.strategy](self, params, return_beams)
+        except BaseException:
+            self.rng.bit_generator.state = rng_state
+            raise
+        self.n_plans += 1
+        return result
+
+    def map_points(self, max_points: int) -> np.ndarray:
+        """At most ``max_points`` map points, [M, 3] float32, evenly strided (deterministic)."""
+        points = self.map.points
+        if len(points) > max_points:
+            index = torch.linspace(0, len(points) - 1, max_points, device=points.device).round().long()
+            points = points[index]
+        return points.cpu().numpy()

@@ -1,0 +1,143 @@
+"""Voxel-hashed map of observed surface points (DESIGN §6.1), pure torch, CPU or CUDA.
+
+Each voxel keeps at most ``max_points_per_voxel`` points: the first distinct ones it was given, in
+the order they were added. Points are stored exactly as given (no snapping to voxel centres). The
+memory is bounded by ``max_points_per_voxel`` times the number of surface voxels, and by an optional
+``max_points`` over the whole map.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import torch
+
+# A voxel key packs three signed 21-bit cell coordinates (relative to ``origin``) into one int64, so
+# sorting keys sorts voxels and ``searchsorted`` finds a voxel among the stored ones.
+_BITS = 21
+_OFFSET = 1 << (_BITS - 1)
+_CELL_LIMIT = _OFFSET  # |cell| must stay below this on every axis
+
+
+class SurfaceMap:
+    """Surface points hashed into cubic voxels of edge ``voxel_size`` metres.
+
+    Parameters
+    ----------
+    voxel_size: voxel edge, metres.
+    max_points_per_voxel: cap on the points a voxel keeps.
+    device: torch device of the stored tensors.
+    origin: world point (metres) of the corner of voxel (0, 0, 0); keys reach
+        ``2**20 * voxel_size`` metres either side of it.
+    max_points: cap on the whole map; points beyond it are dropped (``None``: no cap).
+    """
+
+    def __init__(
+        self,
+        voxel_size: float,
+        max_points_per_voxel: int = 4,
+        device: torch.device | str = "cpu",
+        origin: Sequence[float] = (0.0, 0.0, 0.0),
+        max_points: int | None = None,
+    ):
+        if not voxel_size > 0:
+            raise ValueError(f"voxel_size must be > 0 metres, got {voxel_size}")
+        if max_points_per_voxel < 1:
+            raise ValueError(f"max_points_per_voxel must be >= 1, got {max_points_per_voxel}")
+        self.voxel_size = float(voxel_size)
+        self.max_points_per_voxel = int(max_points_per_voxel)
+        self.max_points = max_points
+        self.device = torch.device(device)
+        self.origin = torch.as_tensor(origin, dtype=torch.float64, device=self.device).reshape(3)
+        self.clear()
+
+    def clear(self) -> None:
+        # Invariant: ``_keys`` is sorted; within one voxel points keep their insertion order.
+        self._points = torch.empty((0, 3), dtype=torch.float32, device=self.device)
+        self._keys = torch.empty((0,), dtype=torch.int64, device=self.device)
+
+    @property
+    def points(self) -> torch.Tensor:
+        """Stored points, [N, 3] float32 world metres, grouped by voxel."""
+        return self._points
+
+    def __len__(self) -> int:
+        return int(self._points.shape[0])
+
+    @property
+    def n_voxels(self) -> int:
+        return int(torch.unique_consecutive(self._keys).numel())
+
+    def voxel_keys(self, points: torch.Tensor) -> torch.Tensor:
+        """int64 key of the voxel holding each of the [M, 3] points."""
+        cell = torch.floor((points.to(torch.float64) - self.origin) / self.voxel_size).to(torch.int64)
+        if cell.numel() and int(cell.abs().max()) >= _CELL_LIMIT:
+            raise ValueError(
+                f"points lie more than {_CELL_LIMIT} voxels of {self.voxel_size} m from the map origin; "
+                "use a larger voxel_size or move the origin"
+            )
+        cell = cell + _OFFSET
+        return (cell[:, 0] << (2 * _BITS)) | (cell[:, 1] << _BITS) | cell[:, 2]
+
+    def add(self, points: torch.Tensor) -> int:
+        """Add the [M, 3] world points (metres) that fit; return how many were added.
+
+        A point is dropped when it equals a stored point or an earlier point of the batch, when its
+        voxel is full, or when the map is full. The map changes only once everything is computed.
+        """
+        points = torch.as_tensor(points, dtype=torch.float32, device=self.device)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"points must have shape [M, 3], got {list(points.shape)}")
+        if not bool(torch.isfinite(points).all()):
+            raise ValueError("points must be finite")
+        if points.shape[0] == 0:
+            return 0
+        points = _first_occurrences(points)
+        keys = self.voxel_keys(points)
+        stored_in_voxel, is_stored = self._match_stored(points, keys)
+        points, keys, stored_in_voxel = points[~is_stored], keys[~is_stored], stored_in_voxel[~is_stored]
+
+        # Rank each new point within its voxel (in input order) and keep those that still fit.
+        order = torch.sort(keys, stable=True).indices
+        _, group, group_size = torch.unique_consecutive(keys[order], return_inverse=True, return_counts=True)
+        group_start = torch.cumsum(group_size, 0) - group_size
+        rank = torch.arange(order.numel(), device=self.device) - group_start[group]
+        fits = rank + stored_in_voxel[order] < self.max_points_per_voxel
+        accepted = torch.sort(order[fits]).values  # back to input order
+        if self.max_points is not None:
+            accepted = accepted[: max(0, self.max_points - len(self))]
+        if accepted.numel() == 0:
+            return 0
+
+        # Merge: a stable sort keeps stored points before new ones within a voxel.
+        all_keys = torch.cat([self._keys, keys[accepted]])
+        merge = torch.sort(all_keys, stable=True).indices
+        all_points = torch.cat([self._points, points[accepted]])
+        self._keys, self._points = all_keys[merge], all_points[merge]
+        return int(accepted.numel())
+
+    def _match_stored(self, points: torch.Tensor, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """For each new point: how many points its voxel already holds, and whether one equals it."""
+        if len(self) == 0:
+            zeros = torch.zeros_like(keys)
+            return zeros, zeros.bool()
+        voxel_keys, voxel_count = torch.unique_consecutive(self._keys, return_counts=True)
+        voxel_start = torch.cumsum(voxel_count, 0) - voxel_count
+        slot = torch.searchsorted(voxel_keys, keys).clamp(max=voxel_keys.numel() - 1)
+        found = voxel_keys[slot] == keys
+        count = torch.where(found, voxel_count[slot], 0)
+        # Compare against the (at most max_points_per_voxel) stored points of the same voxel.
+        offsets = torch.arange(self.max_points_per_voxel, device=self.device)
+        candidates = (voxel_start[slot, None] + offsets).clamp(max=len(self) - 1)  # [M, cap]
+        equal = (self._points[candidates] == points[:, None, :]).all(-1) & (offsets < count[:, None])
+        return count, equal.any(1)
+
+
+def _first_occurrences(points: torch.Tensor) -> torch.Tensor:
+    """The rows of ``points`` without repeats, each kept at its first occurrence, in input order."""
+    _, inverse = torch.unique(points, dim=0, return_inverse=True)
+    n_unique = int(inverse.max()) + 1
+    index = torch.arange(points.shape[0], device=points.device)
+    first = torch.full((n_unique,), points.shape[0], dtype=torch.int64, device=points.device)
+    first = first.scatter_reduce(0, inverse, index, reduce="amin")
+    return points[torch.sort(first).values]

@@ -1,0 +1,148 @@
+"""Shared fixtures: a real planner daemon on a free loopback port, a client, small session specs.
+
+The daemon is one subprocess (``python -m magician.service``) for the whole test session; tests that
+need to stop or freeze a daemon start their own with the ``spawn_daemon`` fixture.
+"""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import pytest
+
+from magician.client import PlannerClient, PlannerUnavailable
+from magician.schemas import Box, DroneGridSpace, Intrinsics, PlanarSpace, PlanParams, SessionSpec
+
+SMALL_INTRINSICS = Intrinsics.from_vertical_fov(64, 48)
+STOP_TIMEOUT_S = 10.0
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class Daemon:
+    endpoint: str
+    planner: str
+    process: subprocess.Popen
+    log_dir: Path
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def stderr(self) -> str:
+        return (self.log_dir / "stderr.txt").read_text()
+
+    @property
+    def stdout(self) -> str:
+        return (self.log_dir / "stdout.txt").read_text()
+
+    def stop(self) -> int:
+        """SIGTERM, wait up to STOP_TIMEOUT_S, then SIGKILL; return the exit code seen."""
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGTERM)
+            try:
+                return self.process.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+                return -9999  # did not stop in time
+        return self.process.returncode
+
+
+def start_daemon(log_dir: Path, planner: str = "test", *args: str) -> Daemon:
+    """Start ``magician-service`` on a free port and wait until its liveliness token is seen."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    with open(log_dir / "stdout.txt", "wb") as out, open(log_dir / "stderr.txt", "wb") as err:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "magician.service", "--listen", endpoint, "--planner", planner, "--device", "cpu", *args],
+            stdout=out, stderr=err, stdin=subprocess.DEVNULL,
+        )
+    daemon = Daemon(endpoint=endpoint, planner=planner, process=process, log_dir=log_dir)
+    with PlannerClient(endpoint, planner=planner, timeout=5.0) as probe:
+        try:
+            probe.wait_until_ready(timeout=60.0)
+        except PlannerUnavailable:
+            process.kill()
+            process.wait()
+            raise RuntimeError(f"daemon did not become ready; stderr:\n{daemon.stderr}") from None
+    return daemon
+
+
+@pytest.fixture(scope="session")
+def daemon(tmp_path_factory):
+    d = start_daemon(tmp_path_factory.mktemp("daemon"))
+    yield d
+    rc = d.stop()
+    assert rc == 0, f"daemon exited with {rc} after SIGTERM; stderr:\n{d.stderr}"
+
+
+@pytest.fixture
+def spawn_daemon(tmp_path):
+    """Factory of extra daemons for tests that stop or freeze one; each is stopped at teardown."""
+    started: list[Daemon] = []
+
+    def spawn(planner: str = "test", *args: str) -> Daemon:
+        started.append(start_daemon(tmp_path / f"daemon{len(started)}", planner, *args))
+        return started[-1]
+
+    yield spawn
+    for d in started:
+        d.stop()
+
+
+@pytest.fixture
+def unused_endpoint() -> str:
+    """A loopback endpoint nothing listens on."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture(scope="session")
+def client(daemon):
+    with PlannerClient(daemon.endpoint, planner=daemon.planner, timeout=10.0) as c:
+        c.wait_until_ready(timeout=10.0)
+        yield c
+
+
+@pytest.fixture(scope="session")
+def small_spec() -> Callable[..., SessionSpec]:
+    """Factory of small, fast specs: a 20 m box, a 5x5x3 drone grid (or a planar robot), 64x48 frames."""
+
+    def make(kind: str = "drone_grid", **overrides) -> SessionSpec:
+        box = Box(min=(-10.0, -10.0, 0.0), max=(10.0, 10.0, 20.0))
+        if kind == "drone_grid":
+            space = DroneGridSpace(camera_box=box, nx=5, ny=5, nz=3)
+        else:
+            space = PlanarSpace(area=box, camera_height=1.5, step=2.0, turn_deg=45.0)
+        fields = dict(bounds=box, action_space=space, sensor_intrinsics=SMALL_INTRINSICS, params=PlanParams(horizon=6))
+        fields.update(overrides)
+        return SessionSpec(**fields)
+
+    return make
+
+
+@pytest.fixture(scope="session")
+def frame() -> Callable[..., tuple[np.ndarray, np.ndarray]]:
+    """Factory of posed frames: a fronto-parallel wall ``distance`` metres ahead of a grid pose."""
+
+    def make(spec: SessionSpec, distance: float = 5.0) -> tuple[np.ndarray, np.ndarray]:
+        space = spec.action_space
+        if isinstance(space, DroneGridSpace):
+            pose = space.pose((2, 2, 1, 2, 0))  # centre of the grid, level, looking along +X
+        else:
+            pose = space.pose((0.0, 0.0, 0.0))
+        depth = np.full((spec.sensor_intrinsics.height, spec.sensor_intrinsics.width), distance, np.float32)
+        return depth, pose
+
+    return make
