@@ -64,7 +64,7 @@ def plot_episode(result, mesh, path: str | Path, bounds=None, camera_box=None) -
     ax_top.autoscale_view()
     ax_top.set(xlabel="x (m)", ylabel="y (m)",
                title=f"{result.scene}: top-down trajectory ({len(xy) - 1} steps, {result.refused_moves} refused)")
-    ax_top.legend(loc="upper right", fontsize=8)
+    ax_top.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=4, fontsize=8, frameon=False)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

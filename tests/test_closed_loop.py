@@ -1,0 +1,101 @@
+"""Closed loop across processes: the simulator plays the robot, a real daemon plans over Zenoh."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import trimesh
+
+from magician.simulator.episode import EpisodeConfig, run_episode
+from magician.simulator.ground_truth import visible_surface
+from magician.simulator.scenes import load_scene
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("gt-cache")
+
+
+@pytest.fixture(scope="module")
+def castle(cache_dir):
+    scene = load_scene("castle")
+    return scene, visible_surface(scene, cache_dir=cache_dir, progress=False)
+
+
+def _env(cache_dir) -> dict:
+    return {**os.environ, "MAGICIAN_CACHE_DIR": str(cache_dir)}
+
+
+def test_episode_coverage_grows_and_every_step_is_recorded(client, castle):
+    scene, gt = castle
+    result = run_episode(client, scene, gt, EpisodeConfig(steps=8, seed=3), progress=False)
+    assert len(result.coverage) == 9 and len(result.poses) == 9 and len(result.actions) == 8
+    assert result.coverage[0] > 0
+    assert all(b >= a for a, b in zip(result.coverage, result.coverage[1:])), "coverage never decreases"
+    assert result.final_coverage == result.coverage[-1]
+    assert 0 < result.auc <= result.final_coverage
+    assert len(result.plan_times_s) >= 1 and len(result.observe_times_s) == 1 + 8 - result.refused_moves
+
+
+def test_same_seed_gives_the_same_trajectory(client, castle):
+    scene, gt = castle
+    a = run_episode(client, scene, gt, EpisodeConfig(steps=6, seed=11), progress=False)
+    b = run_episode(client, scene, gt, EpisodeConfig(steps=6, seed=11), progress=False)
+    c = run_episode(client, scene, gt, EpisodeConfig(steps=6, seed=12), progress=False)
+    assert np.array_equal(np.asarray(a.poses), np.asarray(b.poses))
+    assert a.coverage == b.coverage
+    assert not np.array_equal(np.asarray(a.poses), np.asarray(c.poses))
+
+
+def test_moves_through_the_true_mesh_are_refused(client, castle):
+    """The robot's safety layer refuses a move into a wall and counts it; the pose stays."""
+    scene, gt = castle
+    from magician.simulator.robot import Robot
+
+    robot = Robot(scene.mesh, clearance=scene.spec.robot_clearance)
+    start = scene.spec.start_pose(0)
+    into_ground = start.copy()
+    into_ground[2, 3] = -5.0  # below the ground slab
+    assert not robot.try_move(start, into_ground)
+    assert robot.refused_moves == 1
+
+
+def test_sim_run_on_a_y_up_mesh_file_that_is_not_watertight(daemon, tmp_path, cache_dir):
+    # A tower and an open ground quad, written Y-up as many OBJ exporters do.
+    tower = trimesh.creation.box(extents=(6.0, 6.0, 12.0))
+    tower.apply_translation((0.0, 0.0, 6.0))
+    ground = trimesh.Trimesh(vertices=[[-20, -20, 0], [20, -20, 0], [20, 20, 0], [-20, 20, 0]], faces=[[0, 1, 2], [0, 2, 3]])
+    mesh = trimesh.util.concatenate([tower, ground])
+    assert not mesh.is_watertight
+    mesh.apply_transform(trimesh.transformations.rotation_matrix(-np.pi / 2, (1, 0, 0)))  # Z-up -> Y-up
+    path = tmp_path / "tower.obj"
+    mesh.export(path)
+
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "magician.simulator.cli", "run", "--scene", str(path), "--up-axis", "y",
+           "--steps", "4", "--connect", daemon.endpoint, "--planner", daemon.planner, "--out", str(out), "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=_env(cache_dir))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "final coverage" in proc.stdout
+    result = json.loads((out / "result.json").read_text())
+    assert len(result["coverage"]) == 5 and result["final_coverage"] > 0
+    assert np.asarray(result["poses"]).shape == (5, 4, 4)
+    # Z-up after conversion: every camera is above the ground.
+    assert min(p[2][3] for p in result["poses"]) > 0
+    assert (out / "episode.png").stat().st_size > 10_000
+
+
+def test_demo_runs_the_whole_system_and_stops_its_daemon(tmp_path, cache_dir):
+    out = tmp_path / "demo"
+    cmd = [sys.executable, "-m", "magician.simulator.demo", "demo", "--steps", "5", "--out", str(out), "--no-progress"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=_env(cache_dir))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "daemon stopped (exit code 0)" in proc.stdout
+    line = next(l for l in proc.stdout.splitlines() if "final coverage" in l)
+    assert float(line.split("|")[2]) > 0
+    assert (out / "episode.png").exists() and (out / "result.json").exists()
