@@ -47,7 +47,7 @@ from magician.schemas import (
     StateRequest,
     alive_key,
     check_depth_shape,
-    error_details,
+    validation_error_body,
     pack,
     procedure_key,
     session_key,
@@ -304,14 +304,7 @@ def _request(model: type[R], procedure: str, **fields: Any) -> R:
     try:
         return model(**fields)
     except ValidationError as exc:
-        errors = error_details(exc)
-        exhausted = any(e["type"] == "resource_exhausted" for e in errors)
-        summary = "; ".join(f"{e['loc'] or '<body>'}: {e['msg'].removeprefix('Value error, ')}" for e in errors)
-        body = ErrorBody(
-            code=ErrorCode.RESOURCE_EXHAUSTED if exhausted else ErrorCode.INVALID_ARGUMENT,
-            message=f"invalid {procedure} request (not sent): {summary}",
-            details={"errors": errors},
-        )
+        body = validation_error_body(exc, f"{procedure} request (not sent)")
         raise error_from_body(body) from None
 
 

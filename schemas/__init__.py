@@ -59,6 +59,7 @@ from .messages import (
     StateRequest,
     check_depth_shape,
     error_details,
+    validation_error_body,
 )
 from .version import PROTOCOL_VERSION
 

@@ -301,6 +301,23 @@ PROCEDURES: dict[str, tuple[type[Request], type[Reply]]] = {
 """Procedure name -> (request model, reply model)."""
 
 
+def validation_error_body(exc: Any, what: str, max_listed: int = 5) -> "ErrorBody":
+    """The error reply for a pydantic ``ValidationError`` of ``what`` (e.g. "observe request").
+
+    ``resource_exhausted`` when a limit was exceeded (an oversized image), else ``invalid_argument``;
+    the message lists the first ``max_listed`` problems, the details all of them.
+    """
+    from .errors import ErrorBody, ErrorCode
+
+    errors = error_details(exc)
+    summary = "; ".join(f"{e['loc'] or '<body>'}: {e['msg'].removeprefix('Value error, ')}" for e in errors[:max_listed])
+    if len(errors) > max_listed:
+        summary += f"; and {len(errors) - max_listed} more"
+    if any(e["type"] == "resource_exhausted" for e in errors):
+        return ErrorBody(code=ErrorCode.RESOURCE_EXHAUSTED, message=f"{what} exceeds a limit: {summary}", details={"errors": errors})
+    return ErrorBody(code=ErrorCode.INVALID_ARGUMENT, message=f"invalid {what}: {summary}", details={"errors": errors})
+
+
 def error_details(exc: Any) -> list[dict[str, Any]]:
     """Compact, msgpack-safe list of pydantic validation errors: where, what, and the message."""
     out = []

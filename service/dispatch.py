@@ -39,7 +39,7 @@ from magician.schemas import (
     SessionInfo,
     StateReply,
     StateRequest,
-    error_details,
+    validation_error_body,
     pack,
     parse_key,
     unpack,
@@ -53,9 +53,6 @@ from .session_state import SessionState
 from .strategies import STRATEGIES
 
 log = logging.getLogger("magician.service")
-
-MAX_ERRORS_IN_MESSAGE = 5
-
 
 class Dispatcher:
     """All sessions of one planner and the procedures that act on them. Not thread-safe: one
@@ -254,12 +251,5 @@ def _validate(model: type[BaseModel], body: dict[str, Any], procedure: str) -> A
     try:
         return model.model_validate(body)
     except ValidationError as exc:
-        errors = error_details(exc)
-        summary = "; ".join(
-            f"{e['loc'] or '<body>'}: {e['msg'].removeprefix('Value error, ')}" for e in errors[:MAX_ERRORS_IN_MESSAGE]
-        )
-        if len(errors) > MAX_ERRORS_IN_MESSAGE:
-            summary += f"; and {len(errors) - MAX_ERRORS_IN_MESSAGE} more"
-        if any(e["type"] == "resource_exhausted" for e in errors):
-            raise ServiceError(ErrorCode.RESOURCE_EXHAUSTED, f"{procedure} request exceeds a limit: {summary}", {"errors": errors}) from None
-        raise ServiceError(ErrorCode.INVALID_ARGUMENT, f"invalid {procedure} request: {summary}", {"errors": errors}) from None
+        error = validation_error_body(exc, f"{procedure} request")
+        raise ServiceError(error.code, error.message, error.details) from None
