@@ -45,6 +45,7 @@ from .messages import (
     ObserveReply,
     ObserveRequest,
     PlanParams,
+    PlannerOptions,
     PlanRequest,
     PlanResult,
     PlanStats,

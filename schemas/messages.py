@@ -46,12 +46,27 @@ class PlanParams(WireModel):
     beam_width: int = Field(default=10, ge=1, le=256, description="N_b: beams kept after each depth")
     horizon: int = Field(default=10, ge=1, le=200, description="N_d: look-ahead steps of a trajectory")
     execute_steps: int = Field(default=1, ge=1, le=200, description="N_f: steps the robot should execute before replanning")
+    explored_fraction: float = Field(
+        default=0.02, ge=0.0, le=1.0,
+        description="status 'explored' once the best accumulated gain falls below this fraction of the first plan's",
+    )
 
     @model_validator(mode="after")
     def _execute_within_horizon(self) -> "PlanParams":
         if self.execute_steps > self.horizon:
             raise ValueError(f"execute_steps ({self.execute_steps}) cannot exceed horizon ({self.horizon})")
         return self
+
+
+class PlannerOptions(WireModel):
+    """Knobs of the planner core that are fixed for a session."""
+
+    proxy_density: float = Field(
+        default=1.0, gt=0.0, le=64.0, description="proxy points relative to the planner's default count (Table 9 sweeps 0.5-4)"
+    )
+    collision_radius: Optional[float] = Field(
+        default=None, gt=0.0, description="clearance of planned moves from mapped obstacles, metres; default: the proxy spacing"
+    )
 
 
 class SessionSpec(WireModel):
@@ -69,6 +84,7 @@ class SessionSpec(WireModel):
     strategy: str = Field(default="random", min_length=1, max_length=64)
     params: PlanParams = Field(default_factory=PlanParams)
     seed: int = Field(default=0, ge=0, lt=2**63)
+    planner: PlannerOptions = Field(default_factory=PlannerOptions)
     map_voxel_size: Optional[float] = Field(
         default=None, gt=0.0, description="surface-map voxel edge, metres; default: mean bounds extent / 256"
     )
@@ -203,10 +219,12 @@ class PlanRequest(Request):
     beam_width: Optional[int] = Field(default=None, ge=1, le=256)
     horizon: Optional[int] = Field(default=None, ge=1, le=200)
     execute_steps: Optional[int] = Field(default=None, ge=1, le=200)
+    explored_fraction: Optional[float] = Field(default=None, ge=0.0, le=1.0)
     return_beams: bool = False
 
-    def overrides(self) -> dict[str, int]:
-        return {k: v for k in ("beam_width", "horizon", "execute_steps") if (v := getattr(self, k)) is not None}
+    def overrides(self) -> dict[str, float]:
+        fields = ("beam_width", "horizon", "execute_steps", "explored_fraction")
+        return {k: v for k in fields if (v := getattr(self, k)) is not None}
 
 
 class PlanStats(WireModel):

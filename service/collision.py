@@ -1,0 +1,46 @@
+"""Map-based collision test for planned moves: no ground truth, ever (DESIGN §6).
+
+A move is rejected when its segment passes within ``radius`` of an obstacle point: an observed
+surface point or the centre of an occupied Imagined Gaussian. The test is exact point-to-segment
+distance on the candidates a KD-tree returns, so it never misses a point between samples.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+class CollisionChecker:
+    """Obstacle points [M, 3] (world metres) and a clearance radius (metres)."""
+
+    def __init__(self, points: np.ndarray, radius: float):
+        self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        self.radius = float(radius)
+        self.tree = cKDTree(self.points) if len(self.points) else None
+
+    def segments_free(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """bool [K]: whether each segment start -> end keeps ``radius`` from every obstacle.
+
+        The start itself is not tested (the robot is, or was planned to be, there already), so a
+        pure rotation (start == end) is always free.
+        """
+        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+        ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
+        free = np.ones(len(starts), dtype=bool)
+        if self.tree is None:
+            return free
+        for k, (a, b) in enumerate(zip(starts, ends)):
+            length = float(np.linalg.norm(b - a))
+            if length < 1e-9:
+                continue
+            near = self.tree.query_ball_point((a + b) / 2.0, length / 2.0 + self.radius)
+            if not near:
+                continue
+            p = self.points[near]
+            t = np.clip((p - a) @ (b - a) / length**2, 0.0, 1.0)
+            # Points within the radius of the start only are the robot's own surroundings.
+            d = np.linalg.norm(p - (a + t[:, None] * (b - a)), axis=1)
+            hit = (d < self.radius) & (np.linalg.norm(p - a, axis=1) >= self.radius)
+            free[k] = not bool(hit.any())
+        return free

@@ -1,0 +1,162 @@
+"""Beam search over the action space for the trajectory of largest accumulated coverage gain.
+
+Each beam carries its own novelty vector: a child scores its view under its parent's novelty, then
+the Gaussians that view sees stop being novel for that child only (so a path never counts the same
+surface twice). Every distinct pose is rendered once per plan, through the ``evaluate`` callback,
+in one batch per depth, and its :class:`~magician.service.gain.ViewEffect` is shared by all beams
+that reach it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Hashable, Sequence
+
+import numpy as np
+import torch
+
+from magician.schemas import DroneGridSpace
+
+from .collision import CollisionChecker
+from .gain import ViewEffect
+
+Evaluate = Callable[[np.ndarray], list[ViewEffect]]
+"""poses [B, 4, 4] camera-to-world -> one ViewEffect per pose."""
+
+
+@dataclass
+class BeamPath:
+    """One partial trajectory: the states and actions from the root, per-step gains, novelty."""
+
+    states: list[Any]
+    actions: list[str]
+    gains: list[float]
+    novelty: torch.Tensor
+    total: float = 0.0
+
+    @property
+    def node(self) -> Any:
+        return self.states[-1]
+
+
+@dataclass
+class SearchResult:
+    best: BeamPath
+    beams: list[BeamPath]
+    n_poses_rendered: int = 0
+    n_candidates: int = 0
+    n_rejected: int = 0
+    render_time_s: float = 0.0
+    search_time_s: float = 0.0
+    depth_reached: int = 0
+    stats: dict[str, Any] = field(default_factory=dict)
+
+
+def state_key(space: Any, state: Any) -> Hashable:
+    """A hashable key of an action-space state: grid indices, or a rounded planar (x, y, yaw)."""
+    if isinstance(space, DroneGridSpace):
+        return tuple(state)
+    x, y, yaw = state
+    return (round(x, 6), round(y, 6), round(math.remainder(yaw, 2 * math.pi), 6))
+
+
+class ViewCache:
+    """Renders each distinct pose once per plan; batches the poses that are new at each depth."""
+
+    def __init__(self, space: Any, evaluate: Evaluate):
+        self.space = space
+        self.evaluate = evaluate
+        self.effects: dict[Hashable, ViewEffect] = {}
+        self.render_time_s = 0.0
+
+    def ensure(self, states: Sequence[Any]) -> None:
+        missing: dict[Hashable, Any] = {}
+        for s in states:
+            key = state_key(self.space, s)
+            if key not in self.effects and key not in missing:
+                missing[key] = s
+        if not missing:
+            return
+        t0 = time.perf_counter()
+        poses = np.stack([self.space.pose(s) for s in missing.values()])
+        for key, effect in zip(missing, self.evaluate(poses)):
+            self.effects[key] = effect
+        self.render_time_s += time.perf_counter() - t0
+
+    def __getitem__(self, state: Any) -> ViewEffect:
+        return self.effects[state_key(self.space, state)]
+
+
+def _position(space: Any, state: Any) -> np.ndarray:
+    return space.pose(state)[:3, 3]
+
+
+def expand(space: Any, beams: Sequence[BeamPath], checker: CollisionChecker | None) -> tuple[list[tuple[int, str, Any]], int]:
+    """All collision-free children of ``beams`` as (beam rank, action, state), in deterministic order
+    (beam rank, then the action space's move order); also the number rejected."""
+    children: list[tuple[int, str, Any]] = []
+    starts, ends = [], []
+    for rank, beam in enumerate(beams):
+        for action, state in space.neighbours(beam.node):
+            children.append((rank, action, state))
+            starts.append(_position(space, beam.node))
+            ends.append(_position(space, state))
+    if checker is None or not children:
+        return children, 0
+    free = checker.segments_free(np.array(starts), np.array(ends))
+    kept = [c for c, ok in zip(children, free) if ok]
+    return kept, len(children) - len(kept)
+
+
+def beam_search(
+    space: Any,
+    root: Any,
+    base_novelty: torch.Tensor,
+    evaluate: Evaluate,
+    checker: CollisionChecker | None,
+    beam_width: int,
+    horizon: int,
+) -> SearchResult:
+    """Keep the ``beam_width`` best partial trajectories by accumulated gain for ``horizon`` depths.
+
+    Ties are broken by insertion order (parent rank, then move order), so the result is
+    deterministic. If no child survives at some depth the search stops there; the best beam may
+    then be shorter than ``horizon`` (empty if the root itself has no free move).
+    """
+    t_start = time.perf_counter()
+    cache = ViewCache(space, evaluate)
+    beams = [BeamPath(states=[root], actions=[], gains=[], novelty=base_novelty)]
+    n_candidates = n_rejected = depth = 0
+    for depth in range(1, horizon + 1):
+        children, rejected = expand(space, beams, checker)
+        n_candidates += len(children) + rejected
+        n_rejected += rejected
+        if not children:
+            depth -= 1
+            break
+        cache.ensure([state for _, _, state in children])
+        scored = []
+        for order, (rank, action, state) in enumerate(children):
+            gain = cache[state].gain(beams[rank].novelty)
+            scored.append((beams[rank].total + gain, order, rank, action, state, gain))
+        scored.sort(key=lambda c: (-c[0], c[1]))
+        next_beams = []
+        for total, _, rank, action, state, gain in scored[:beam_width]:
+            parent = beams[rank]
+            novelty = parent.novelty.clone()
+            novelty[cache[state].seen] = 0.0
+            next_beams.append(BeamPath(parent.states + [state], parent.actions + [action], parent.gains + [gain], novelty, total))
+        beams = next_beams
+    elapsed = time.perf_counter() - t_start
+    return SearchResult(
+        best=beams[0],
+        beams=beams,
+        n_poses_rendered=len(cache.effects),
+        n_candidates=n_candidates,
+        n_rejected=n_rejected,
+        render_time_s=cache.render_time_s,
+        search_time_s=elapsed - cache.render_time_s,
+        depth_reached=depth,
+    )

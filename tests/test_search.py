@@ -1,0 +1,95 @@
+"""Beam search on synthetic gain tables: one Gaussian per pose, its contribution is the pose's gain."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from magician.schemas import Box, DroneGridSpace, PlanarSpace
+from magician.service.collision import CollisionChecker
+from magician.service.gain import ViewEffect
+from magician.service.search import beam_search, state_key
+
+# A corridor of 7 positions along x, one orientation: moves are x+ and x- only.
+LINE = DroneGridSpace(camera_box=Box(min=(0, 0, 0), max=(7, 1, 1)), nx=7, ny=1, nz=1, n_elevation=1, n_azimuth=1)
+
+
+def table_evaluator(space, gains: dict, counter: list):
+    """ViewEffect of each pose: Gaussian #ix contributes gains[ix] and is seen by that view."""
+
+    def evaluate(poses: np.ndarray) -> list[ViewEffect]:
+        counter.append(len(poses))
+        out = []
+        for pose in poses:
+            ix = space.nearest_index(pose)[0]
+            g = torch.tensor([ix])
+            out.append(ViewEffect(g, torch.tensor([float(gains.get(ix, 0.0))]), g))
+        return out
+
+    return evaluate
+
+
+def novelty() -> torch.Tensor:
+    return torch.ones(LINE.nx)
+
+
+def test_beam_finds_the_two_step_plan_that_greedy_misses():
+    # From x=3: left pays 5 then 0; right pays 4 then 10. Greedy takes left (5 < 14).
+    gains = {2: 5.0, 1: 0.0, 4: 4.0, 5: 10.0}
+    root = (3, 0, 0, 0, 0)
+    greedy = beam_search(LINE, root, novelty(), table_evaluator(LINE, gains, []), None, beam_width=1, horizon=2)
+    beam = beam_search(LINE, root, novelty(), table_evaluator(LINE, gains, []), None, beam_width=2, horizon=2)
+    assert greedy.best.actions[0] == "x-" and greedy.best.total == pytest.approx(5.0)
+    assert beam.best.actions == ["x+", "x+"] and beam.best.total == pytest.approx(14.0)
+    assert beam.best.gains == pytest.approx([4.0, 10.0])
+
+
+def test_a_path_never_scores_the_same_gaussians_twice():
+    # Going right then back left revisits x=4: its Gaussian is no longer novel on that path.
+    gains = {4: 10.0}
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), None, beam_width=4, horizon=3)
+    for beam in result.beams:
+        assert beam.total <= 10.0 + 1e-9
+    assert result.best.total == pytest.approx(10.0)
+
+
+def test_each_distinct_pose_is_rendered_once_per_plan():
+    calls: list[int] = []
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, {5: 1.0}, calls), None, beam_width=10, horizon=6)
+    assert sum(calls) == result.n_poses_rendered
+    assert result.n_poses_rendered <= LINE.nx  # only 7 poses exist in the corridor
+    assert result.n_candidates > result.n_poses_rendered  # beams shared renders
+
+
+def test_ties_are_broken_deterministically_by_move_order():
+    flat = {i: 1.0 for i in range(LINE.nx)}
+    a = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, flat, []), None, beam_width=3, horizon=3)
+    b = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, flat, []), None, beam_width=3, horizon=3)
+    assert [x.actions for x in a.beams] == [x.actions for x in b.beams]
+    assert a.best.actions[0] == "x+"  # MOVES order: x+ before x-
+
+
+def test_collisions_prune_moves_and_no_free_move_leaves_an_empty_best():
+    gains = {4: 10.0, 2: 1.0}
+    wall = np.array([[4.5, 0.5, 0.5]])  # exactly the position of x=4
+    checker = CollisionChecker(wall, radius=0.3)
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), checker, beam_width=2, horizon=1)
+    assert result.best.actions == ["x-"] and result.n_rejected == 1
+    boxed = CollisionChecker(np.array([[4.5, 0.5, 0.5], [2.5, 0.5, 0.5]]), radius=0.3)
+    stuck = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), boxed, beam_width=2, horizon=3)
+    assert stuck.best.actions == [] and stuck.depth_reached == 0
+
+
+def test_collision_checker_is_exact_between_samples_and_ignores_rotations():
+    checker = CollisionChecker(np.array([[5.0, 0.29, 0.0]]), radius=0.3)
+    assert not checker.segments_free(np.array([[0.0, 0, 0]]), np.array([[10.0, 0, 0]]))[0]
+    far = CollisionChecker(np.array([[5.0, 0.31, 0.0]]), radius=0.3)
+    assert far.segments_free(np.array([[0.0, 0, 0]]), np.array([[10.0, 0, 0]]))[0]
+    assert checker.segments_free(np.array([[5.0, 0.29, 0.0]]), np.array([[5.0, 0.29, 0.0]]))[0]  # rotation in place
+
+
+def test_planar_states_are_keyed_modulo_a_full_turn():
+    space = PlanarSpace(area=Box(min=(0, 0, 0), max=(5, 5, 1)), turn_deg=90)
+    assert state_key(space, (1.0, 2.0, 0.0)) == state_key(space, (1.0, 2.0, 2 * np.pi))
+    assert state_key(space, (1.0, 2.0, 0.0)) != state_key(space, (1.0, 2.0, np.pi / 2))
