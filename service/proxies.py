@@ -28,7 +28,7 @@ from magician.schemas import Box, Intrinsics, depth_to_points
 
 DEFAULT_PROXY_COUNT = 64_000
 """Proxy points of a session at density 1. The official code uses 800k uniform random points on a
-GPU; 64k keeps one frame's update within ~15-25 ms on a 2-core CPU (see ``integrate``) while
+GPU; 64k keeps one frame's update at ~35 ms on a 2-core CPU (456x256 frame, ~40k points) while
 giving about a metre of spacing over a 50 x 50 x 25 m scene. A session asks for
 ``proxy_count(density)`` = ``DEFAULT_PROXY_COUNT * density`` (supplementary Table 9 studies this
 density; scale it up on a GPU)."""
@@ -340,6 +340,8 @@ class ProxyPoints:
             padding = [k // 2 for k in kernel]
             grid = F.max_pool3d(grid, kernel_size=kernel, stride=1, padding=padding)
         candidates = grid.reshape(-1).nonzero().squeeze(1)
-        tree = cKDTree(points.cpu().numpy(), balanced_tree=False, compact_nodes=False)
-        distance, _ = tree.query(self.positions[candidates].cpu().numpy(), distance_upper_bound=self.max_surface_distance)
+        # Unbalanced, uncompacted, 32-point leaves: the fastest build + query measured for ~40k frame points.
+        tree = cKDTree(points.cpu().numpy(), leafsize=32, balanced_tree=False, compact_nodes=False)
+        queries = self.positions[candidates].cpu().numpy()
+        distance, _ = tree.query(queries, distance_upper_bound=self.max_surface_distance)
         return torch.as_tensor(distance, dtype=torch.float32).to(self.device), candidates
