@@ -22,8 +22,9 @@ class CollisionChecker:
     def segments_free(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         """bool [K]: whether each segment start -> end keeps ``radius`` from every obstacle.
 
-        The start itself is not tested (the robot is, or was planned to be, there already), so a
-        pure rotation (start == end) is always free.
+        A point already closer than ``radius`` to the start only blocks a move that brings the
+        robot closer to it still, so a robot that finds itself too close can always back away; a
+        pure rotation (start == end) is therefore always free.
         """
         starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
         ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
@@ -39,8 +40,7 @@ class CollisionChecker:
                 continue
             p = self.points[near]
             t = np.clip((p - a) @ (b - a) / length**2, 0.0, 1.0)
-            # Points within the radius of the start only are the robot's own surroundings.
             d = np.linalg.norm(p - (a + t[:, None] * (b - a)), axis=1)
-            hit = (d < self.radius) & (np.linalg.norm(p - a, axis=1) >= self.radius)
-            free[k] = not bool(hit.any())
+            closer = d < np.linalg.norm(p - a, axis=1) - 1e-9
+            free[k] = not bool(((d < self.radius) & closer).any())
         return free

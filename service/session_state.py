@@ -24,6 +24,8 @@ from magician.schemas import (
 )
 
 from .errors import ServiceError
+from .occupancy import GeometricOccupancy, OccupancyModel
+from .proxies import ProxyPoints, proxy_count
 from .strategies import STRATEGIES
 from .surface_map import SurfaceMap
 
@@ -54,11 +56,21 @@ class SessionState:
         self.map = SurfaceMap(
             voxel_size, MAX_POINTS_PER_VOXEL, device, origin=spec.bounds.min, max_points=MAX_MAP_POINTS
         )
+        # The proxies are seeded like everything else: the same seed gives the same lattice jitter.
+        self.proxies = ProxyPoints.create(spec.bounds, proxy_count(spec.planner.proxy_density), spec.seed, device)
+        self.occupancy: OccupancyModel = GeometricOccupancy()
         self.reset()
+
+    @property
+    def collision_radius(self) -> float:
+        """Clearance of planned moves from mapped obstacles, metres (default: the proxy spacing)."""
+        return self.spec.planner.collision_radius or self.proxies.spacing
 
     def reset(self) -> None:
         """Forget every frame and plan; the random generator restarts from ``spec.seed``."""
         self.map.clear()
+        self.proxies.reset()
+        self.first_plan_gain: float | None = None  # reference of the 'explored' status
         self.camera_poses: list[np.ndarray] = []  # [4, 4] float64 camera-to-world, one per frame
         self.last_seq: int | None = None
         self._recent_seqs: set[int] = set()
@@ -91,8 +103,10 @@ class SessionState:
             raise ServiceError(ErrorCode.INVALID_ARGUMENT, f"depth: {exc} (from {source})") from None
         points = depth_to_points(depth, intrinsics, request.pose, max_range=self.spec.sensor_range)
         inside = points[self.spec.bounds.contains(points)]
-        # Commit: the map add is itself all-or-nothing, the rest cannot fail.
-        n_added = self.map.add(torch.from_numpy(inside).to(self.device))
+        # Commit: proxies.integrate and map.add are each all-or-nothing, the rest cannot fail.
+        inside_t = torch.from_numpy(inside).to(self.device)
+        self.proxies.integrate(depth, intrinsics, request.pose, self.spec.sensor_range, points_world=inside_t)
+        n_added = self.map.add(inside_t)
         self.camera_poses.append(np.array(request.pose, dtype=np.float64))
         self.last_seq = request.seq
         self._remember_seq(request.seq)

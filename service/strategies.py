@@ -58,16 +58,24 @@ def plan_result(
 def plan_random(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
     """Random walk: ``horizon`` uniformly random valid moves from the current pose.
 
-    Gains are 0: this baseline has no gain model. The only beam is the trajectory itself.
+    A move is valid when the action space allows it and its segment keeps the collision radius
+    from the observed surface (the same map-based test as the other strategies). Gains are 0: this
+    baseline has no gain model. The only beam is the trajectory itself.
     """
+    from .pipeline import collision_checker
+
     start = time.perf_counter()
     space = state.spec.action_space
+    checker = collision_checker(state)
     node: Any = snap_to_space(space, state.current_pose)
     poses: list[np.ndarray] = []
     actions: list[str] = []
     n_candidates = 0
     for _ in range(params.horizon):
         moves = space.neighbours(node)
+        here = space.pose(node)[:3, 3]
+        targets = np.array([space.pose(s)[:3, 3] for _, s in moves]).reshape(-1, 3)
+        moves = [m for m, ok in zip(moves, checker.segments_free(np.repeat(here[None], len(moves), 0), targets)) if ok]
         if not moves:
             break
         n_candidates += len(moves)
@@ -87,7 +95,56 @@ def plan_random(state: "SessionState", params: PlanParams, return_beams: bool = 
     return plan_result(state, params, poses, actions, gains, stats, beams=beams)
 
 
+def plan_magician(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
+    """MAGICIAN: beam search over the Imagined-Gaussian coverage gain (N_b x N_d from params)."""
+    from .pipeline import plan_beam_search
+
+    return plan_beam_search(state, params, return_beams)
+
+
+def plan_greedy(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
+    """Greedy next-best view on the same gain: N_b = N_d = 1 whatever the params say."""
+    from .pipeline import plan_beam_search
+
+    return plan_beam_search(state, params, return_beams, greedy=True)
+
+
+def plan_frontier(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
+    """Frontier-based exploration: the moves to the nearest reachable pose that sees a frontier."""
+    from .frontier import frontier_path, frontier_reach
+    from .pipeline import collision_checker
+    from .gaussians import build_gaussians
+
+    start = time.perf_counter()
+    space = state.spec.action_space
+    gaussians = build_gaussians(state.proxies, state.occupancy.predict(state.proxies))
+    checker = collision_checker(state, gaussians)
+    t_map = time.perf_counter()
+    status, states, actions, n_frontier = frontier_path(
+        space, snap_to_space(space, state.current_pose), state.proxies, checker, state.spec.planning_camera,
+        frontier_reach(space, state.spec.sensor_range),
+    )
+    states, actions = states[: params.horizon], actions[: params.horizon]
+    poses = [space.pose(s) for s in states]
+    elapsed = time.perf_counter() - start
+    stats = PlanStats(time_s=elapsed, stage_times_s={"map": t_map - start, "search": elapsed - (t_map - start)},
+                      n_gaussians=len(gaussians), n_candidates=n_frontier)
+    gains = [0.0] * len(actions)
+    if status == "explored":
+        return plan_result(state, params, poses, actions, gains, stats, status=PlanStatus.EXPLORED,
+                           reason="no frontier left between seen-free and never-seen space")
+    if status == "no_free_move":
+        return plan_result(state, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE,
+                           reason=f"{n_frontier} frontier points, none reachable through free moves")
+    beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
+    return plan_result(state, params, poses, actions, gains, stats,
+                       reason=f"nearest of {n_frontier} frontier points is {len(actions)} moves away", beams=beams)
+
+
 STRATEGIES: dict[str, Strategy] = {
+    "magician": plan_magician,
+    "greedy": plan_greedy,
+    "frontier": plan_frontier,
     "random": plan_random,
 }
-"""Strategy name -> plan function. ``magician``, ``greedy`` and ``frontier`` join in later issues."""
+"""Strategy name -> plan function (DESIGN §7)."""

@@ -16,7 +16,7 @@ from typing import Optional
 import numpy as np
 
 from magician.client import PlannerClient
-from magician.schemas import PlanParams, PlanStatus, SessionSpec, depth_to_points
+from magician.schemas import PlannerOptions, PlanParams, PlanStatus, SessionSpec, depth_to_points
 
 from .metrics import CoverageTracker, auc, final_coverage
 from .robot import Robot
@@ -35,6 +35,8 @@ class EpisodeConfig:
     execute_steps: Optional[int] = None
     plan_timeout: float = 120.0
     observe_timeout: float = 30.0
+    planning_scale: Optional[float] = None  # planning resolution relative to the sensor's (default 1/4)
+    proxy_density: Optional[float] = None  # proxy points relative to the planner's default
 
 
 @dataclass
@@ -83,6 +85,8 @@ def session_spec_for(scene: Scene, config: EpisodeConfig, sensor: DepthSensor) -
         strategy=config.strategy,
         params=params,
         seed=config.seed,
+        planning_intrinsics=None if config.planning_scale is None else sensor.intrinsics.scaled(config.planning_scale),
+        planner=PlannerOptions(proxy_density=config.proxy_density or 1.0),
         label=f"{scene.name} start {config.start} {config.strategy}",
     )
 

@@ -1,0 +1,155 @@
+"""Planner-core latency on the built-in scene: plan() and observe() after 10, 50 and 90 closed-loop
+steps, distinct poses rendered per plan, renders per second, and the naive / optimised time ratio
+measured side by side in the same run. A script that measures and prints, not a test.
+
+    python bench/plan_latency.py                      # CPU, defaults
+    python bench/plan_latency.py --device cuda        # on a GPU box
+    python bench/plan_latency.py --planning-scale 0.25 --proxy-density 2
+
+Runs in-process on the planner core (no Zenoh), closing the loop with the Embree simulator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))  # the naive reference planner lives with the tests
+
+from naive_planner import naive_plan  # noqa: E402
+
+from magician.schemas import ObserveRequest, PlannerOptions  # noqa: E402
+from magician.service.device import resolve_device  # noqa: E402
+from magician.service.session_state import SessionState  # noqa: E402
+from magician.simulator.episode import EpisodeConfig, session_spec_for  # noqa: E402
+from magician.simulator.robot import Robot  # noqa: E402
+from magician.simulator.scenes import load_scene  # noqa: E402
+from magician.simulator.sensor import DepthSensor, RayCaster  # noqa: E402
+
+
+def percentile(values, q) -> float:
+    return float(np.percentile(np.asarray(values), q)) if len(values) else float("nan")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default: %(default)s)")
+    parser.add_argument("--scene", default="castle")
+    parser.add_argument("--start", type=int, default=0)
+    parser.add_argument("--checkpoints", type=int, nargs="+", default=[10, 50, 90])
+    parser.add_argument("--repeats", type=int, default=7, help="plan() calls timed at each checkpoint")
+    parser.add_argument("--planning-scale", type=float, default=None, help="planning resolution / sensor resolution")
+    parser.add_argument("--proxy-density", type=float, default=1.0)
+    parser.add_argument("--no-naive", action="store_true", help="skip the naive reference (slow)")
+    parser.add_argument("--out", default="runs/bench/plan_latency.json")
+    args = parser.parse_args(argv)
+
+    try:
+        device = resolve_device(args.device)
+    except (RuntimeError, ValueError) as exc:
+        print(f"plan_latency: {exc}", file=sys.stderr)
+        return 2
+    scene = load_scene(args.scene)
+    caster = RayCaster(scene.mesh)
+    sensor = DepthSensor(scene.mesh, max_range=scene.spec.sensor_range, caster=caster)
+    robot = Robot(scene.mesh, clearance=scene.spec.robot_clearance, caster=caster)
+    spec = session_spec_for(scene, EpisodeConfig(strategy="magician", start=args.start), sensor)
+    updates = {"planner": PlannerOptions(proxy_density=args.proxy_density)}
+    if args.planning_scale is not None:
+        updates["planning_intrinsics"] = spec.sensor_intrinsics.scaled(args.planning_scale)
+    spec = spec.model_copy(update=updates)
+    state = SessionState("bench", spec, device)
+    params = spec.params
+    camera = spec.planning_camera
+    print(f"device {device} ({torch.get_num_threads()} threads), scene {scene.name}, {len(state.proxies)} proxies "
+          f"(spacing {state.proxies.spacing:.2f} m), planning {camera.width}x{camera.height}, "
+          f"N_b={params.beam_width} N_d={params.horizon}", flush=True)
+
+    pose = scene.spec.start_pose(args.start)
+    frames, observe_s, rows = [], [], []
+    for step in range(max(args.checkpoints) + 1):
+        depth = sensor.render(pose)
+        t0 = time.perf_counter()
+        state.integrate(ObserveRequest(seq=step, depth=depth, pose=pose))
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        observe_s.append(time.perf_counter() - t0)
+        frames.append((depth, pose))
+        if step in args.checkpoints:
+            rows.append(measure(state, frames, params, step, args.repeats, not args.no_naive))
+            print(format_row(rows[-1]), flush=True)
+        plan = state.plan(params)
+        if plan.actions and robot.try_move(pose, plan.poses[0]):
+            pose = plan.poses[0]
+
+    report = {
+        "device": str(device), "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+        "torch": torch.__version__, "scene": scene.name, "proxies": len(state.proxies),
+        "planning_resolution": [camera.width, camera.height], "beam_width": params.beam_width, "horizon": params.horizon,
+        "observe_p50_ms": 1000 * percentile(observe_s[1:], 50), "observe_p95_ms": 1000 * percentile(observe_s[1:], 95),
+        "checkpoints": rows,
+    }
+    print_table(report)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2))
+    print(f"wrote {out}")
+    return 0
+
+
+def measure(state, frames, params, step, repeats, with_naive) -> dict:
+    times, plans = [], []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        plans.append(state.plan(params))
+        times.append(time.perf_counter() - t0)
+    state.n_plans -= repeats  # these plans were measurements, not part of the episode
+    plan = plans[-1]
+    row = {
+        "step": step, "plan_p50_s": percentile(times, 50), "plan_p95_s": percentile(times, 95),
+        "poses_rendered": plan.stats.n_poses_rendered, "candidates": plan.stats.n_candidates,
+        "gaussians": plan.stats.n_gaussians, "stages_s": plan.stats.stage_times_s,
+        "renders_per_s": plan.stats.n_poses_rendered / max(plan.stats.stage_times_s["render"], 1e-9),
+        "ms_per_distinct_pose": 1000 * percentile(times, 50) / max(plan.stats.n_poses_rendered, 1),
+    }
+    if with_naive:
+        t0 = time.perf_counter()
+        actions, gains, _, renders = naive_plan(state, frames, params)
+        row["naive_s"] = time.perf_counter() - t0
+        row["naive_renders"] = renders
+        row["naive_over_optimised"] = row["naive_s"] / row["plan_p50_s"]
+        row["same_answer"] = actions == plan.actions and bool(np.allclose(gains, plan.gains, rtol=1e-4, atol=1e-3))
+    return row
+
+
+def format_row(r: dict) -> str:
+    naive = f", naive {r['naive_s']:.2f} s ({r['naive_over_optimised']:.1f}x, same answer: {r['same_answer']})" if "naive_s" in r else ""
+    return (f"step {r['step']:3d}: plan p50 {1000 * r['plan_p50_s']:.0f} ms, p95 {1000 * r['plan_p95_s']:.0f} ms, "
+            f"{r['poses_rendered']} poses, {r['gaussians']} Gaussians, {r['ms_per_distinct_pose']:.2f} ms/pose{naive}")
+
+
+def print_table(report: dict) -> None:
+    head = ("step", "plan p50 ms", "plan p95 ms", "poses", "ms/pose", "renders/s", "Gaussians", "naive s", "naive/opt", "same")
+    print("\n| " + " | ".join(head) + " |\n|" + "---|" * len(head))
+    for r in report["checkpoints"]:
+        cells = (r["step"], f"{1000 * r['plan_p50_s']:.0f}", f"{1000 * r['plan_p95_s']:.0f}", r["poses_rendered"],
+                 f"{r['ms_per_distinct_pose']:.2f}", f"{r['renders_per_s']:.0f}", r["gaussians"],
+                 f"{r.get('naive_s', float('nan')):.2f}", f"{r.get('naive_over_optimised', float('nan')):.1f}",
+                 r.get("same_answer", "-"))
+        print("| " + " | ".join(str(c) for c in cells) + " |")
+    first, last = report["checkpoints"][0], report["checkpoints"][-1]
+    print(f"\nobserve() p50 {report['observe_p50_ms']:.0f} ms (p95 {report['observe_p95_ms']:.0f} ms) per "
+          f"456x256 frame; plan after {last['step']} / after {first['step']} steps: "
+          f"{last['plan_p50_s'] / first['plan_p50_s']:.2f}x")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,113 @@
+"""The MAGICIAN planning pipeline of one session (DESIGN §6):
+
+    proxies → occupancy → Imagined Gaussians → render (each distinct pose once) → gain → beam search
+
+``plan_beam_search`` serves both ``magician`` (beam search) and ``greedy`` (N_b = N_d = 1 on the
+same gain). It only reads the session state; the stage times go into the plan's stats.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+
+from magician.schemas import Beam, Intrinsics, PlanParams, PlanResult, PlanStats, PlanStatus
+
+from .collision import CollisionChecker
+from .gain import ViewEffect, depth_threshold, depth_weight, split_view_effects
+from .gaussians import ImaginedGaussians, build_gaussians
+from .render import render_batch
+from .search import beam_search
+
+if TYPE_CHECKING:
+    from .session_state import SessionState
+
+
+def render_effects(
+    gaussians: ImaginedGaussians, poses: np.ndarray, intrinsics: Intrinsics, d_th: float, max_range: float
+) -> list[ViewEffect]:
+    """Render ``poses`` [B, 4, 4] once and return what each view means to the linear gain."""
+    if len(gaussians) == 0:
+        empty = torch.zeros(0, dtype=torch.long, device=gaussians.means.device)
+        return [ViewEffect(empty, empty.float(), empty) for _ in range(len(poses))]
+    c2w = torch.as_tensor(np.asarray(poses), dtype=torch.float32, device=gaussians.means.device)
+    out = render_batch(
+        gaussians.means, gaussians.opacities, gaussians.scale, c2w, intrinsics,
+        pixel_weight=lambda depth: depth_weight(depth, d_th, max_range), max_range=max_range,
+    )
+    return split_view_effects(len(poses), out.contrib_view, out.contrib_gaussian, out.contrib_value,
+                              out.seen_view, out.seen_gaussian)
+
+
+def obstacle_points(state: "SessionState", voxel: float, extra: torch.Tensor | None = None) -> np.ndarray:
+    """Observed surface points (one per ``voxel`` metres) plus ``extra`` [K, 3] points (the occupied
+    Gaussian centres), as [M, 3] float64 for the collision checker."""
+    points = state.map.points
+    if len(points):
+        keys = torch.floor(points / voxel).long()
+        _, first = np.unique(keys.cpu().numpy(), axis=0, return_index=True)
+        points = points[torch.as_tensor(np.sort(first), device=points.device)]
+    if extra is not None:
+        points = torch.cat([points, extra.to(points.device)])
+    return points.cpu().numpy().astype(np.float64)
+
+
+def collision_checker(state: "SessionState", gaussians: ImaginedGaussians | None = None) -> CollisionChecker:
+    """Moves must keep the session's collision radius from the map (and the Gaussians, if given)."""
+    radius = state.collision_radius
+    extra = None if gaussians is None else gaussians.means
+    return CollisionChecker(obstacle_points(state, radius / 2.0, extra), radius)
+
+
+def plan_beam_search(state: "SessionState", params: PlanParams, return_beams: bool, greedy: bool = False) -> PlanResult:
+    """Beam search (or greedy one-step search) over the Imagined-Gaussian coverage gain."""
+    from .strategies import plan_result, snap_to_space
+
+    t0 = time.perf_counter()
+    spec = state.spec
+    occupancy = state.occupancy.predict(state.proxies)
+    t1 = time.perf_counter()
+    gaussians = build_gaussians(state.proxies, occupancy)
+    checker = collision_checker(state, gaussians)
+    t2 = time.perf_counter()
+
+    beam_width, horizon = (1, 1) if greedy else (params.beam_width, params.horizon)
+    d_th = depth_threshold(spec.bounds)
+    camera = spec.planning_camera
+    space = spec.action_space
+    result = beam_search(
+        space, snap_to_space(space, state.current_pose), gaussians.novelty,
+        lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range),
+        checker, beam_width, horizon,
+    )
+    best = result.best
+    stats = PlanStats(
+        time_s=time.perf_counter() - t0,
+        stage_times_s={"occupancy": t1 - t0, "gaussians": t2 - t1, "render": result.render_time_s,
+                       "search": result.search_time_s},
+        n_poses_rendered=result.n_poses_rendered,
+        n_gaussians=len(gaussians),
+        n_candidates=result.n_candidates,
+        n_rejected=result.n_rejected,
+    )
+    poses = [space.pose(s) for s in best.states[1:]]
+    beams = None
+    if return_beams:
+        beams = [Beam(poses=np.stack([space.pose(s) for s in b.states[1:]]).reshape(-1, 4, 4), actions=b.actions,
+                      gain=b.total) for b in result.beams]
+    if not best.actions:
+        return plan_result(state, params, poses, [], [], stats, status=PlanStatus.NO_FREE_MOVE, beams=beams,
+                           reason=f"every move from the current pose passes within {state.collision_radius:.2f} m "
+                           "of a mapped obstacle")
+    status, reason = PlanStatus.OK, f"best of {len(result.beams)} beams, accumulated gain {best.total:.1f}"
+    if state.first_plan_gain is None and best.total > 0:
+        state.first_plan_gain = best.total
+    reference = state.first_plan_gain
+    if reference is not None and best.total < params.explored_fraction * reference:
+        status = PlanStatus.EXPLORED
+        reason = (f"best accumulated gain {best.total:.2f} is below {params.explored_fraction:g} x the first "
+                  f"plan's {reference:.2f}: nothing novel left within reach")
+    return plan_result(state, params, poses, best.actions, best.gains, stats, status=status, reason=reason, beams=beams)

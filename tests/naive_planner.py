@@ -1,0 +1,95 @@
+"""The naive reference planner (tests and benchmarks only), as the official code plans.
+
+It does everything the optimised planner shares or keeps incrementally from scratch, every time:
+- it replays every past frame into fresh proxy points to get carving and observed flags (the
+  official code re-renders every past camera; the cost grows with the history);
+- it renders every candidate of every beam separately, coloured with that beam's novelty, and takes
+  the gain from the rendered novelty image ``sum_p w(p) I(p)`` instead of the linear form;
+- it tests collisions by brute-force point-to-segment distance to every obstacle point.
+
+Same inputs, same answer: that is what ``test_optimised_planner_equals_naive`` asserts.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from magician.schemas import PlanParams, depth_to_points
+from magician.service.gain import depth_threshold, depth_weight
+from magician.service.gaussians import build_gaussians
+from magician.service.pipeline import obstacle_points
+from magician.service.proxies import ProxyPoints
+from magician.service.render import render_batch
+from magician.service.strategies import snap_to_space
+
+
+@dataclass
+class NaiveBeam:
+    states: list
+    actions: list
+    gains: list
+    novelty: torch.Tensor
+    total: float = 0.0
+
+
+def replay_proxies(state, frames) -> ProxyPoints:
+    """Fresh proxies of the session, with every past frame ``(depth, pose)`` integrated again."""
+    spec = state.spec
+    proxies = ProxyPoints.create(state.proxies.bounds, len(state.proxies), spec.seed, state.device)
+    assert torch.equal(proxies.positions, state.proxies.positions)
+    for depth, pose in frames:
+        points = depth_to_points(depth, spec.sensor_intrinsics, pose, spec.sensor_range)
+        inside = torch.from_numpy(points[spec.bounds.contains(points)])
+        proxies.integrate(depth, spec.sensor_intrinsics, pose, spec.sensor_range, points_world=inside)
+    return proxies
+
+
+def segment_free(points: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> bool:
+    length = np.linalg.norm(b - a)
+    if length < 1e-9 or len(points) == 0:
+        return True
+    t = np.clip((points - a) @ (b - a) / length**2, 0.0, 1.0)
+    d = np.linalg.norm(points - (a + t[:, None] * (b - a)), axis=1)
+    return not bool(((d < radius) & (d < np.linalg.norm(points - a, axis=1) - 1e-9)).any())
+
+
+def naive_plan(state, frames, params: PlanParams):
+    """Best beam of the naive search: (actions, per-step gains, total, number of renders)."""
+    spec = state.spec
+    space = spec.action_space
+    proxies = replay_proxies(state, frames)
+    gaussians = build_gaussians(proxies, state.occupancy.predict(proxies))
+    radius = state.collision_radius
+    obstacles = obstacle_points(state, radius / 2.0, gaussians.means)
+    d_th = depth_threshold(spec.bounds)
+    camera = spec.planning_camera
+    beams = [NaiveBeam([snap_to_space(space, state.current_pose)], [], [], gaussians.novelty.clone())]
+    renders = 0
+    for _ in range(params.horizon):
+        children = []
+        for beam in beams:
+            here = space.pose(beam.states[-1])
+            for action, nxt in space.neighbours(beam.states[-1]):
+                pose = space.pose(nxt)
+                if not segment_free(obstacles, here[:3, 3], pose[:3, 3], radius):
+                    continue
+                out = render_batch(
+                    gaussians.means, gaussians.opacities, gaussians.scale,
+                    torch.as_tensor(pose[None], dtype=torch.float32), camera,
+                    novelty=beam.novelty, max_range=spec.sensor_range,
+                )
+                renders += 1
+                gain = float((depth_weight(out.depth, d_th, spec.sensor_range) * out.novelty).sum())
+                novelty = beam.novelty.clone()
+                novelty[out.seen_gaussian] = 0.0
+                children.append(NaiveBeam(beam.states + [nxt], beam.actions + [action], beam.gains + [gain],
+                                          novelty, beam.total + gain))
+        if not children:
+            break
+        children.sort(key=lambda c: -c.total)  # stable: ties keep (beam, move) order
+        beams = children[: params.beam_width]
+    best = beams[0]
+    return best.actions, best.gains, best.total, renders

@@ -1,0 +1,182 @@
+"""The planner core in-process on a small ray-cast scene: magician, greedy, frontier, random."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from magician.schemas import Box, DroneGridSpace, Intrinsics, PlanarSpace, pose_from_angles, ObserveRequest, PlannerOptions, PlanParams, PlanStatus, SessionSpec
+from magician.service.session_state import SessionState
+from magician.simulator.scene_spec import auto_spec
+from magician.simulator.sensor import DepthSensor
+
+from naive_planner import naive_plan, segment_free
+
+SENSOR = Intrinsics.from_vertical_fov(96, 54, 60.0)
+PLANNING = Intrinsics.from_vertical_fov(48, 27, 60.0)
+
+
+@pytest.fixture(scope="module")
+def world():
+    """Two towers on a ground slab, ~30 m across; depth from Embree."""
+    parts = [trimesh.creation.box(extents=(40, 40, 1.0)).apply_translation((0, 0, -0.5))]
+    for x, h in ((-6, 10.0), (6, 6.0)):
+        parts.append(trimesh.creation.box(extents=(5, 5, h)).apply_translation((x, 0, h / 2)))
+    mesh = trimesh.util.concatenate(parts)
+    spec = auto_spec(mesh, "towers", seed=0)
+    return mesh, spec, DepthSensor(mesh, SENSOR, max_range=spec.sensor_range)
+
+
+def session(world, strategy: str, seed: int = 0, **params) -> SessionState:
+    mesh, scene_spec, _ = world
+    spec = SessionSpec(
+        bounds=scene_spec.bounds, action_space=scene_spec.action_space(), sensor_intrinsics=SENSOR,
+        planning_intrinsics=PLANNING, sensor_range=scene_spec.sensor_range, strategy=strategy, seed=seed,
+        params=PlanParams(**params), planner=PlannerOptions(proxy_density=0.15),
+    )
+    return SessionState("test", spec, torch.device("cpu"))
+
+
+def observe(state: SessionState, world, poses) -> list:
+    _, _, sensor = world
+    frames = []
+    for pose in poses:
+        depth = sensor.render(pose)
+        state.integrate(ObserveRequest(seq=state.n_frames, depth=depth, pose=pose))
+        frames.append((depth, pose))
+    return frames
+
+
+def start_poses(world, n: int = 2):
+    _, spec, _ = world
+    space = spec.action_space()
+    first = spec.start_indices[0]
+    poses = [space.pose(first)]
+    for _, nxt in space.neighbours(first)[: n - 1]:
+        poses.append(space.pose(nxt))
+    return poses
+
+
+def test_magician_plan_reports_its_stages_and_a_full_horizon(world):
+    state = session(world, "magician", beam_width=4, horizon=4)
+    observe(state, world, start_poses(world))
+    plan = state.plan(state.spec.params, return_beams=True)
+    assert plan.status is PlanStatus.OK, plan.reason
+    assert len(plan.actions) == 4 and plan.poses.shape == (4, 4, 4)
+    assert set(plan.stats.stage_times_s) == {"occupancy", "gaussians", "render", "search"}
+    assert plan.stats.n_gaussians > 0 and plan.stats.n_poses_rendered > 0
+    assert plan.stats.n_poses_rendered < plan.stats.n_candidates  # beams shared renders
+    assert sum(plan.gains) > 0
+    assert len(plan.beams) == 4
+    assert [b.gain for b in plan.beams] == sorted((b.gain for b in plan.beams), reverse=True)
+    assert plan.beams[0].gain == pytest.approx(sum(plan.gains))
+
+
+def test_greedy_is_one_step_on_the_same_gain(world):
+    greedy = session(world, "greedy", beam_width=8, horizon=8)
+    magician = session(world, "magician", beam_width=1, horizon=1)
+    for s in (greedy, magician):
+        observe(s, world, start_poses(world))
+    a, b = greedy.plan(greedy.spec.params), magician.plan(magician.spec.params)
+    assert len(a.actions) == 1
+    assert a.actions == b.actions and a.gains == pytest.approx(b.gains)
+
+
+def test_same_seed_same_frames_same_plan(world):
+    plans = []
+    for _ in range(2):
+        state = session(world, "magician", seed=5, beam_width=3, horizon=3)
+        observe(state, world, start_poses(world))
+        plans.append(state.plan(state.spec.params))
+    assert plans[0].actions == plans[1].actions
+    assert np.array_equal(plans[0].poses, plans[1].poses) and plans[0].gains == plans[1].gains
+
+
+def test_optimised_planner_equals_naive(world):
+    state = session(world, "magician", beam_width=3, horizon=3)
+    frames = observe(state, world, start_poses(world, 3))
+    fast = state.plan(state.spec.params)
+    actions, gains, total, renders = naive_plan(state, frames, state.spec.params)
+    assert fast.actions == actions
+    assert fast.gains == pytest.approx(gains, rel=1e-4, abs=1e-3)
+    assert renders > fast.stats.n_poses_rendered
+
+
+def test_planned_moves_keep_clear_of_the_mapped_surface(world):
+    state = session(world, "magician", beam_width=4, horizon=6)
+    observe(state, world, start_poses(world))
+    plan = state.plan(state.spec.params, return_beams=True)
+    obstacles = state.map.points.numpy().astype(np.float64)
+    radius = state.collision_radius
+    for beam in plan.beams:
+        path = [state.current_pose[:3, 3]] + [p[:3, 3] for p in beam.poses]
+        for a, b in zip(path, path[1:]):
+            assert segment_free(obstacles, a, b, radius)
+
+
+def test_no_free_move_is_a_status_not_an_error():
+    # A closed 6 m room, mapped all around; without rotations every move is a translation towards a wall.
+    room = trimesh.creation.box(extents=(6.0, 6.0, 6.0))
+    box = Box(min=(-3, -3, -3), max=(3, 3, 3))
+    space = DroneGridSpace(camera_box=box, nx=3, ny=3, nz=3, n_elevation=1, n_azimuth=1)
+    spec = SessionSpec(bounds=box, action_space=space, sensor_intrinsics=SENSOR, planning_intrinsics=PLANNING,
+                       sensor_range=20.0, strategy="magician", params=PlanParams(beam_width=2, horizon=2),
+                       planner=PlannerOptions(proxy_density=0.05, collision_radius=2.5))
+    state = SessionState("room", spec, torch.device("cpu"))
+    sensor = DepthSensor(room, SENSOR, max_range=20.0)
+    views = [(0.0, a) for a in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)] + [(1.2, 0.0), (-1.2, 0.0)]
+    for seq, (elevation, azimuth) in enumerate(views + [(0.0, 0.0)]):
+        pose = pose_from_angles((0, 0, 0), elevation, azimuth)
+        state.integrate(ObserveRequest(seq=seq, depth=sensor.render(pose), pose=pose))
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.NO_FREE_MOVE and plan.actions == [] and "obstacle" in plan.reason
+    assert plan.stats.n_rejected == 6
+
+
+def test_explored_once_the_gain_falls_below_the_first_plans_fraction(world):
+    state = session(world, "magician", beam_width=2, horizon=2)
+    observe(state, world, start_poses(world, 1))
+    first = state.plan(state.spec.params)
+    assert first.status is PlanStatus.OK and state.first_plan_gain == pytest.approx(sum(first.gains))
+    state.first_plan_gain = 1e12  # as if the first plan had seen far more novel surface
+    later = state.plan(state.spec.params)
+    assert later.status is PlanStatus.EXPLORED and "first plan" in later.reason
+    assert len(later.actions) == 2  # the trajectory is still given
+
+
+def test_frontier_heads_for_never_seen_space(world):
+    state = session(world, "frontier", horizon=20)
+    observe(state, world, start_poses(world, 1))
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.OK, plan.reason
+    assert 1 <= len(plan.actions) <= 20
+    assert all(np.allclose(p[3], [0, 0, 0, 1]) for p in plan.poses)
+
+
+def test_random_walk_is_seeded_and_avoids_the_mapped_surface(world):
+    plans = []
+    for seed in (1, 1, 2):
+        state = session(world, "random", seed=seed, horizon=8)
+        observe(state, world, start_poses(world))
+        plans.append(state.plan(state.spec.params))
+    assert plans[0].actions == plans[1].actions and plans[0].actions != plans[2].actions
+    obstacles = state.map.points.numpy().astype(np.float64)
+    path = [state.current_pose[:3, 3]] + [p[:3, 3] for p in plans[2].poses]
+    assert all(segment_free(obstacles, a, b, state.collision_radius) for a, b in zip(path, path[1:]))
+
+
+def test_magician_plans_for_a_wheeled_robot_too(world):
+    _, scene_spec, _ = world
+    lo, hi = scene_spec.camera_box.min, scene_spec.camera_box.max
+    area = Box(min=(lo[0], lo[1], 0.0), max=(hi[0], hi[1], 3.0))
+    planar = PlanarSpace(area=area, camera_height=2.0, step=2.0, turn_deg=30.0)
+    state = session(world, "magician", beam_width=3, horizon=4)
+    state.spec = state.spec.model_copy(update={"action_space": planar})
+    start = (float(lo[0]) + 1.0, float(lo[1]) + 1.0, np.pi / 4)  # a corner, facing the towers
+    observe(state, world, [planar.pose(start)])
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.OK, plan.reason
+    assert len(plan.actions) == 4 and set(plan.actions) <= {"forward", "turn_left", "turn_right"}
+    assert np.allclose(plan.poses[:, 2, 3], 2.0)  # the camera stays at its height
