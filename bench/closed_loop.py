@@ -26,7 +26,7 @@ from magician.simulator.episode import EpisodeConfig, run_episode
 from magician.simulator.ground_truth import visible_surface
 from magician.simulator.scenes import load_scene
 
-VARIANTS = {"default": {}, "res2x": {"planning_scale": 0.5}, "density2x": {"proxy_density": 2.0}}
+VARIANTS = {"default": {}, "res2x": {"planning_scale": 0.25}, "density2x": {"proxy_density": 2.0}}
 
 
 def main(argv=None) -> int:

@@ -21,6 +21,9 @@ from .version import PROTOCOL_VERSION
 MAX_DEPTH_PIXELS = 4096 * 2048
 """Largest depth frame accepted (8.4 MP); a bigger one is ``resource_exhausted``."""
 
+PLANNING_SCALE = 0.125
+"""Default planning resolution relative to the sensor's."""
+
 DEFAULT_SENSOR_INTRINSICS = Intrinsics.from_vertical_fov(456, 256, 60.0)
 """The simulator's depth camera: 456x256 pixels, 60 degrees vertical field of view."""
 
@@ -78,10 +81,10 @@ class SessionSpec(WireModel):
         default=DEFAULT_SENSOR_INTRINSICS, description="intrinsics of observed frames unless a frame gives its own"
     )
     planning_intrinsics: Optional[Intrinsics] = Field(
-        default=None, description="intrinsics of planning renders; default: the sensor's at 1/4 resolution"
+        default=None, description="intrinsics of planning renders; default: the sensor's at 1/8 resolution"
     )
     sensor_range: float = Field(default=40.0, gt=0.0, description="depth beyond this is ignored, metres")
-    strategy: str = Field(default="random", min_length=1, max_length=64)
+    strategy: str = Field(default="magician", min_length=1, max_length=64, description="magician, greedy, frontier or random")
     params: PlanParams = Field(default_factory=PlanParams)
     seed: int = Field(default=0, ge=0, lt=2**63)
     planner: PlannerOptions = Field(default_factory=PlannerOptions)
@@ -92,7 +95,9 @@ class SessionSpec(WireModel):
 
     @property
     def planning_camera(self) -> Intrinsics:
-        return self.planning_intrinsics or self.sensor_intrinsics.scaled(0.25)
+        # 1/8 (57x32 for the default sensor): a pixel then spans ~0.7 m at 20 m, about one proxy
+        # spacing, and the planner renders 2.4x faster than at 1/4 (bench/plan_latency.py).
+        return self.planning_intrinsics or self.sensor_intrinsics.scaled(PLANNING_SCALE)
 
     @property
     def voxel_size(self) -> float:

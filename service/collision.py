@@ -12,12 +12,15 @@ from scipy.spatial import cKDTree
 
 
 class CollisionChecker:
-    """Obstacle points [M, 3] (world metres) and a clearance radius (metres)."""
+    """Obstacle points [M, 3] (world metres), a clearance radius (metres), and segments the robot
+    is known not to pass (moves it was sent but did not make), blocked both ways."""
 
-    def __init__(self, points: np.ndarray, radius: float):
+    def __init__(self, points: np.ndarray, radius: float, blocked_segments: list[tuple[np.ndarray, np.ndarray]] = ()):
         self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         self.radius = float(radius)
         self.tree = cKDTree(self.points) if len(self.points) else None
+        self.blocked = {_segment_key(a, b) for a, b in blocked_segments}
+        self.blocked |= {_segment_key(b, a) for a, b in blocked_segments}
 
     def segments_free(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         """bool [K]: whether each segment start -> end keeps ``radius`` from every obstacle.
@@ -29,9 +32,13 @@ class CollisionChecker:
         starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
         ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
         free = np.ones(len(starts), dtype=bool)
+        if self.blocked:
+            free &= [_segment_key(a, b) not in self.blocked for a, b in zip(starts, ends)]
         if self.tree is None:
             return free
         for k, (a, b) in enumerate(zip(starts, ends)):
+            if not free[k]:
+                continue
             length = float(np.linalg.norm(b - a))
             if length < 1e-9:
                 continue
@@ -44,3 +51,8 @@ class CollisionChecker:
             closer = d < np.linalg.norm(p - a, axis=1) - 1e-9
             free[k] = not bool(((d < self.radius) & closer).any())
         return free
+
+
+def _segment_key(a: np.ndarray, b: np.ndarray) -> tuple:
+    """Hashable key of a directed segment, to the millimetre (grid poses repeat exactly)."""
+    return tuple(np.round(np.concatenate([a, b]), 3).tolist())

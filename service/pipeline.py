@@ -47,9 +47,13 @@ def obstacle_points(state: "SessionState", voxel: float, extra: torch.Tensor | N
     Gaussian centres), as [M, 3] float64 for the collision checker."""
     points = state.map.points
     if len(points):
-        keys = torch.floor(points / voxel).long()
-        _, first = np.unique(keys.cpu().numpy(), axis=0, return_index=True)
-        points = points[torch.as_tensor(np.sort(first), device=points.device)]
+        cell = torch.floor((points - points.min(0).values) / voxel).long()
+        dims = cell.max(0).values + 1
+        key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+        _, inverse = torch.unique(key, return_inverse=True)
+        first = torch.full((int(inverse.max()) + 1,), len(key), dtype=torch.long, device=key.device)
+        first = first.scatter_reduce(0, inverse, torch.arange(len(key), device=key.device), reduce="amin")
+        points = points[torch.sort(first).values]  # the first point of each voxel, in map order
     if extra is not None:
         points = torch.cat([points, extra.to(points.device)])
     return points.cpu().numpy().astype(np.float64)
@@ -59,7 +63,7 @@ def collision_checker(state: "SessionState", gaussians: ImaginedGaussians | None
     """Moves must keep the session's collision radius from the map (and the Gaussians, if given)."""
     radius = state.collision_radius
     extra = None if gaussians is None else gaussians.means
-    return CollisionChecker(obstacle_points(state, radius / 2.0, extra), radius)
+    return CollisionChecker(obstacle_points(state, radius / 2.0, extra), radius, state.refused_segments)
 
 
 def plan_beam_search(state: "SessionState", params: PlanParams, return_beams: bool, greedy: bool = False) -> PlanResult:

@@ -90,7 +90,10 @@ class ViewCache:
 
 
 def _position(space: Any, state: Any) -> np.ndarray:
-    return space.pose(state)[:3, 3]
+    """Camera centre of a state, without building its rotation (the search asks for many)."""
+    if isinstance(space, DroneGridSpace):
+        return space.position(*state[:3])
+    return np.array([state[0], state[1], space.camera_height])
 
 
 def expand(space: Any, beams: Sequence[BeamPath], checker: CollisionChecker | None) -> tuple[list[tuple[int, str, Any]], int]:

@@ -71,6 +71,8 @@ class SessionState:
         self.map.clear()
         self.proxies.reset()
         self.first_plan_gain: float | None = None  # reference of the 'explored' status
+        self.refused_segments: list[tuple[np.ndarray, np.ndarray]] = []  # moves the robot did not make
+        self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (start, first target) positions
         self.camera_poses: list[np.ndarray] = []  # [4, 4] float64 camera-to-world, one per frame
         self.last_seq: int | None = None
         self._recent_seqs: set[int] = set()
@@ -137,6 +139,7 @@ class SessionState:
             raise ServiceError(
                 ErrorCode.FAILED_PRECONDITION, "plan needs at least one observe: the current pose is unknown"
             )
+        self._learn_refused_move()
         rng_state = self.rng.bit_generator.state
         try:
             result = STRATEGIES[self.spec.strategy](self, params, return_beams)
@@ -144,7 +147,23 @@ class SessionState:
             self.rng.bit_generator.state = rng_state
             raise
         self.n_plans += 1
+        start = self.current_pose[:3, 3]
+        self._last_plan = (start.copy(), result.poses[0, :3, 3].copy()) if len(result.actions) else None
         return result
+
+    def _learn_refused_move(self) -> None:
+        """If the robot is still where the last plan started although that plan's first move was a
+        translation, the robot's safety layer refused it (or the robot chose not to go): do not
+        plan it again. Without this, a deterministic planner replans the same refused move forever,
+        since the map holds nothing that blocks it (the obstacle is still unseen)."""
+        if self._last_plan is None:
+            return
+        start, target = self._last_plan
+        here = self.current_pose[:3, 3]
+        length = np.linalg.norm(target - start)
+        if length > 1e-6 and np.linalg.norm(here - start) < 0.25 * length:  # pose noise is not a move
+            self.refused_segments.append((start, target))
+        self._last_plan = None
 
     def map_points(self, max_points: int) -> np.ndarray:
         """At most ``max_points`` map points, [M, 3] float32, evenly strided (deterministic)."""

@@ -20,7 +20,8 @@ def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
                         help="up axis of a mesh file; many OBJ and all glTF files are Y-up (default: %(default)s)")
     parser.add_argument("--spec", default=None,
                         help="scene spec JSON (bounds, camera box, grid, starts); generated when absent")
-    parser.add_argument("--strategy", default="random", help="planner strategy for the session (default: %(default)s)")
+    parser.add_argument("--strategy", default="magician", choices=("magician", "greedy", "frontier", "random"),
+                        help="planner strategy for the session (default: %(default)s)")
     parser.add_argument("--steps", type=int, default=steps, help="moves in the episode (default: %(default)s)")
     parser.add_argument("--start", type=int, default=0, help="index of the scene's start pose (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scene and of the session (default: %(default)s)")

@@ -28,14 +28,14 @@ from .sensor import DepthSensor, RayCaster
 class EpisodeConfig:
     steps: int = 100
     start: int = 0
-    strategy: str = "random"
+    strategy: str = "magician"
     seed: int = 0
     horizon: Optional[int] = None
     beam_width: Optional[int] = None
     execute_steps: Optional[int] = None
     plan_timeout: float = 120.0
     observe_timeout: float = 30.0
-    planning_scale: Optional[float] = None  # planning resolution relative to the sensor's (default 1/4)
+    planning_scale: Optional[float] = None  # planning resolution relative to the sensor's (default 1/8)
     proxy_density: Optional[float] = None  # proxy points relative to the planner's default
 
 

@@ -125,7 +125,8 @@ def small_spec() -> Callable[..., SessionSpec]:
             space = DroneGridSpace(camera_box=box, nx=5, ny=5, nz=3)
         else:
             space = PlanarSpace(area=box, camera_height=1.5, step=2.0, turn_deg=45.0)
-        fields = dict(bounds=box, action_space=space, sensor_intrinsics=SMALL_INTRINSICS, params=PlanParams(horizon=6))
+        fields = dict(bounds=box, action_space=space, sensor_intrinsics=SMALL_INTRINSICS, params=PlanParams(horizon=6),
+                      strategy="random")
         fields.update(overrides)
         return SessionSpec(**fields)
 

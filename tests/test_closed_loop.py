@@ -33,7 +33,7 @@ def _env(cache_dir) -> dict:
 
 def test_episode_coverage_grows_and_every_step_is_recorded(client, castle):
     scene, gt = castle
-    result = run_episode(client, scene, gt, EpisodeConfig(steps=8, seed=3), progress=False)
+    result = run_episode(client, scene, gt, EpisodeConfig(steps=8, seed=3), progress=False)  # magician
     assert len(result.coverage) == 9 and len(result.poses) == 9 and len(result.actions) == 8
     assert result.coverage[0] > 0
     assert all(b >= a for a, b in zip(result.coverage, result.coverage[1:])), "coverage never decreases"
@@ -42,13 +42,19 @@ def test_episode_coverage_grows_and_every_step_is_recorded(client, castle):
     assert len(result.plan_times_s) >= 1 and len(result.observe_times_s) == 1 + 8 - result.refused_moves
 
 
-def test_same_seed_gives_the_same_trajectory(client, castle):
+@pytest.mark.parametrize("strategy", ["random", "magician"])
+def test_same_seed_gives_the_same_trajectory(client, castle, strategy):
     scene, gt = castle
-    a = run_episode(client, scene, gt, EpisodeConfig(steps=6, seed=11), progress=False)
-    b = run_episode(client, scene, gt, EpisodeConfig(steps=6, seed=11), progress=False)
-    c = run_episode(client, scene, gt, EpisodeConfig(steps=6, seed=12), progress=False)
+    a = run_episode(client, scene, gt, EpisodeConfig(steps=4, seed=11, strategy=strategy), progress=False)
+    b = run_episode(client, scene, gt, EpisodeConfig(steps=4, seed=11, strategy=strategy), progress=False)
     assert np.array_equal(np.asarray(a.poses), np.asarray(b.poses))
-    assert a.coverage == b.coverage
+    assert a.coverage == b.coverage and a.actions == b.actions
+
+
+def test_another_seed_gives_another_random_walk(client, castle):
+    scene, gt = castle
+    a = run_episode(client, scene, gt, EpisodeConfig(steps=6, seed=11, strategy="random"), progress=False)
+    c = run_episode(client, scene, gt, EpisodeConfig(steps=6, seed=12, strategy="random"), progress=False)
     assert not np.array_equal(np.asarray(a.poses), np.asarray(c.poses))
 
 

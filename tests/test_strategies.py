@@ -180,3 +180,20 @@ def test_magician_plans_for_a_wheeled_robot_too(world):
     assert plan.status is PlanStatus.OK, plan.reason
     assert len(plan.actions) == 4 and set(plan.actions) <= {"forward", "turn_left", "turn_right"}
     assert np.allclose(plan.poses[:, 2, 3], 2.0)  # the camera stays at its height
+
+
+@pytest.mark.parametrize("strategy", ["magician", "frontier"])
+def test_a_move_the_robot_did_not_make_is_not_planned_again(world, strategy):
+    state = session(world, strategy, beam_width=3, horizon=3)
+    observe(state, world, start_poses(world, 1))
+    first = state.plan(state.spec.params)
+    for _ in range(10):  # execute rotations until the plan starts with a translation
+        if first.actions[0][0] in "xyz":
+            break
+        observe(state, world, [first.poses[0]])
+        first = state.plan(state.spec.params)
+    assert first.actions[0][0] in "xyz", "the test needs a plan that translates"
+    refused = first.poses[0][:3, 3]
+    again = state.plan(state.spec.params)  # no new frame: the robot is where it was
+    assert len(state.refused_segments) == 1
+    assert not np.allclose(again.poses[0][:3, 3], refused) or again.actions[0][0] not in "xyz"
