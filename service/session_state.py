@@ -105,6 +105,7 @@ class SessionState:
             raise ServiceError(ErrorCode.INVALID_ARGUMENT, f"depth: {exc} (from {source})") from None
         points = depth_to_points(depth, intrinsics, request.pose, max_range=self.spec.sensor_range)
         inside = points[self.spec.bounds.contains(points)]
+        self._learn_refused_move(request.pose)
         # Commit: proxies.integrate and map.add are each all-or-nothing, the rest cannot fail.
         inside_t = torch.from_numpy(inside).to(self.device)
         self.proxies.integrate(depth, intrinsics, request.pose, self.spec.sensor_range, points_world=inside_t)
@@ -139,7 +140,6 @@ class SessionState:
             raise ServiceError(
                 ErrorCode.FAILED_PRECONDITION, "plan needs at least one observe: the current pose is unknown"
             )
-        self._learn_refused_move()
         rng_state = self.rng.bit_generator.state
         try:
             result = STRATEGIES[self.spec.strategy](self, params, return_beams)
@@ -151,15 +151,16 @@ class SessionState:
         self._last_plan = (start.copy(), result.poses[0, :3, 3].copy()) if len(result.actions) else None
         return result
 
-    def _learn_refused_move(self) -> None:
-        """If the robot is still where the last plan started although that plan's first move was a
-        translation, the robot's safety layer refused it (or the robot chose not to go): do not
-        plan it again. Without this, a deterministic planner replans the same refused move forever,
-        since the map holds nothing that blocks it (the obstacle is still unseen)."""
+    def _learn_refused_move(self, pose: np.ndarray) -> None:
+        """A new frame taken where the last plan started, although that plan's first move was a
+        translation, means the robot's safety layer refused the move (or the robot chose not to
+        go): do not plan it again. Without this a deterministic planner replans the same refused
+        move forever, since the map holds nothing that blocks it (the obstacle is still unseen).
+        Only a frame counts as news: plan() retried without one changes nothing."""
         if self._last_plan is None:
             return
         start, target = self._last_plan
-        here = self.current_pose[:3, 3]
+        here = pose[:3, 3]
         length = np.linalg.norm(target - start)
         if length > 1e-6 and np.linalg.norm(here - start) < 0.25 * length:  # pose noise is not a move
             self.refused_segments.append((start, target))

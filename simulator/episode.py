@@ -145,8 +145,10 @@ def run_episode(
                     actions.append(action)
                     coverage.append(capture())
                 else:
+                    # A real robot keeps sensing where it stands; the new frame also tells the
+                    # planner that the move was refused.
                     actions.append(f"refused:{action}")
-                    coverage.append(coverage[-1])
+                    coverage.append(capture())
                 poses.append(pose)
                 bar.update(1)
                 if actions[-1].startswith("refused:"):

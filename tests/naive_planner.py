@@ -19,6 +19,7 @@ import torch
 
 from magician.schemas import PlanParams, depth_to_points
 from magician.service.gain import depth_threshold, depth_weight
+from magician.service.collision import CollisionChecker
 from magician.service.gaussians import build_gaussians
 from magician.service.pipeline import obstacle_points
 from magician.service.proxies import ProxyPoints
@@ -64,6 +65,7 @@ def naive_plan(state, frames, params: PlanParams):
     gaussians = build_gaussians(proxies, state.occupancy.predict(proxies))
     radius = state.collision_radius
     obstacles = obstacle_points(state, radius / 2.0, gaussians.means)
+    refused = CollisionChecker(np.zeros((0, 3)), radius, state.refused_segments)  # only the refused moves
     d_th = depth_threshold(spec.bounds)
     camera = spec.planning_camera
     beams = [NaiveBeam([snap_to_space(space, state.current_pose)], [], [], gaussians.novelty.clone())]
@@ -75,6 +77,8 @@ def naive_plan(state, frames, params: PlanParams):
             for action, nxt in space.neighbours(beam.states[-1]):
                 pose = space.pose(nxt)
                 if not segment_free(obstacles, here[:3, 3], pose[:3, 3], radius):
+                    continue
+                if not refused.segments_free(here[None, :3, 3], pose[None, :3, 3])[0]:
                     continue
                 out = render_batch(
                     gaussians.means, gaussians.opacities, gaussians.scale,

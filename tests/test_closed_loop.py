@@ -39,7 +39,7 @@ def test_episode_coverage_grows_and_every_step_is_recorded(client, castle):
     assert all(b >= a for a, b in zip(result.coverage, result.coverage[1:])), "coverage never decreases"
     assert result.final_coverage == result.coverage[-1]
     assert 0 < result.auc <= result.final_coverage
-    assert len(result.plan_times_s) >= 1 and len(result.observe_times_s) == 1 + 8 - result.refused_moves
+    assert len(result.plan_times_s) >= 1 and len(result.observe_times_s) == 1 + 8
 
 
 @pytest.mark.parametrize("strategy", ["random", "magician"])

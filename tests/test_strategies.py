@@ -194,6 +194,8 @@ def test_a_move_the_robot_did_not_make_is_not_planned_again(world, strategy):
         first = state.plan(state.spec.params)
     assert first.actions[0][0] in "xyz", "the test needs a plan that translates"
     refused = first.poses[0][:3, 3]
-    again = state.plan(state.spec.params)  # no new frame: the robot is where it was
+    assert state.plan(state.spec.params).actions == first.actions  # a retry without a frame is no news
+    observe(state, world, [state.current_pose])  # a new frame from where the robot still is
+    again = state.plan(state.spec.params)
     assert len(state.refused_segments) == 1
     assert not np.allclose(again.poses[0][:3, 3], refused) or again.actions[0][0] not in "xyz"
