@@ -84,7 +84,7 @@ def summarize(rows: list[dict], steps: int) -> None:
     for r in rows:
         if r["steps"] == steps:
             groups.setdefault((r["variant"], r["strategy"]), []).append(r)
-    print(f"\n| variant | strategy | starts | AUC mean ± std | final coverage mean ± std | plan p50 ms | episode s | refused |")
+    print("\n| variant | strategy | starts | AUC mean ± std | final coverage mean ± std | plan p50 ms | episode s | refused |")
     print("|---|---|---|---|---|---|---|---|")
     for (variant, strategy), rs in sorted(groups.items()):
         auc = np.array([r["auc"] for r in rs])

@@ -15,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from pydantic_core import PydanticCustomError
 
 from .action_space import ActionSpace
+from .errors import ErrorBody, ErrorCode
 from .geometry import Box, Intrinsics, NDArray, PoseMatrix
 from .version import PROTOCOL_VERSION
 
@@ -324,14 +325,12 @@ PROCEDURES: dict[str, tuple[type[Request], type[Reply]]] = {
 """Procedure name -> (request model, reply model)."""
 
 
-def validation_error_body(exc: Any, what: str, max_listed: int = 5) -> "ErrorBody":
+def validation_error_body(exc: Any, what: str, max_listed: int = 5) -> ErrorBody:
     """The error reply for a pydantic ``ValidationError`` of ``what`` (e.g. "observe request").
 
     ``resource_exhausted`` when a limit was exceeded (an oversized image), else ``invalid_argument``;
     the message lists the first ``max_listed`` problems, the details all of them.
     """
-    from .errors import ErrorBody, ErrorCode
-
     errors = error_details(exc)
     summary = "; ".join(f"{e['loc'] or '<body>'}: {e['msg'].removeprefix('Value error, ')}" for e in errors[:max_listed])
     if len(errors) > max_listed:

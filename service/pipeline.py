@@ -21,6 +21,7 @@ from .gain import ViewEffect, depth_threshold, depth_weight, split_view_effects
 from .gaussians import ImaginedGaussians, build_gaussians
 from .render import render_batch
 from .search import beam_search
+from .trajectory import plan_result, snap_to_space
 
 if TYPE_CHECKING:
     from .session_state import SessionState
@@ -68,8 +69,6 @@ def collision_checker(state: "SessionState", gaussians: ImaginedGaussians | None
 
 def plan_beam_search(state: "SessionState", params: PlanParams, return_beams: bool, greedy: bool = False) -> PlanResult:
     """Beam search (or greedy one-step search) over the Imagined-Gaussian coverage gain."""
-    from .strategies import plan_result, snap_to_space
-
     t0 = time.perf_counter()
     spec = state.spec
     occupancy = state.occupancy.predict(state.proxies)

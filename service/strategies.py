@@ -1,58 +1,30 @@
 """Planning strategies (DESIGN §7), chosen per session by name.
 
 A strategy is a function ``plan(state, params, return_beams) -> PlanResult``: it reads the session
-state (current pose, surface map, seeded generator ``state.rng``), must not change anything but the
-generator, and returns a trajectory of poses reachable from the current pose by the session's action
-space. It never raises for a scene it cannot plan in: it returns a status and a reason instead.
+state (current pose, surface map, proxies, seeded generator ``state.rng``), changes nothing but the
+generator (and ``first_plan_gain``, the reference of the explored status), and returns a trajectory
+of poses reachable from the current pose by the session's action space. It never raises for a scene it cannot plan in: it returns a status and a reason instead.
 Register a new strategy by adding it to :data:`STRATEGIES`.
 """
 
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Any, Callable, Hashable
+from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from magician.schemas import ActionSpace, Beam, DroneGridSpace, PlanParams, PlanResult, PlanStats, PlanStatus
+from magician.schemas import Beam, PlanParams, PlanResult, PlanStats, PlanStatus
+
+from .frontier import frontier_path, frontier_reach
+from .gaussians import build_gaussians
+from .pipeline import collision_checker, plan_beam_search
+from .trajectory import plan_result, snap_to_space
 
 if TYPE_CHECKING:
     from .session_state import SessionState
 
 Strategy = Callable[["SessionState", PlanParams, bool], PlanResult]
-
-
-def snap_to_space(space: ActionSpace, T_wc: np.ndarray) -> Hashable:
-    """The action-space state closest to the camera-to-world pose ``T_wc``."""
-    if isinstance(space, DroneGridSpace):
-        return space.nearest_index(T_wc)
-    return space.state_of(T_wc)
-
-
-def plan_result(
-    state: "SessionState",
-    params: PlanParams,
-    poses: list[np.ndarray],
-    actions: list[str],
-    gains: list[float],
-    stats: PlanStats,
-    status: PlanStatus = PlanStatus.OK,
-    reason: str = "",
-    beams: list[Beam] | None = None,
-) -> PlanResult:
-    """Assemble the reply of a strategy; the fields every strategy fills the same way."""
-    return PlanResult(
-        status=status,
-        reason=reason,
-        strategy=state.spec.strategy,
-        poses=np.asarray(poses, dtype=np.float64).reshape(len(poses), 4, 4),
-        actions=actions,
-        gains=gains,
-        execute_steps=min(params.execute_steps, len(actions)),
-        plan_index=state.n_plans,
-        stats=stats,
-        beams=beams,
-    )
 
 
 def plan_random(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
@@ -62,8 +34,6 @@ def plan_random(state: "SessionState", params: PlanParams, return_beams: bool = 
     from the observed surface (the same map-based test as the other strategies). Gains are 0: this
     baseline has no gain model. The only beam is the trajectory itself.
     """
-    from .pipeline import collision_checker
-
     start = time.perf_counter()
     space = state.spec.action_space
     checker = collision_checker(state)
@@ -97,24 +67,16 @@ def plan_random(state: "SessionState", params: PlanParams, return_beams: bool = 
 
 def plan_magician(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
     """MAGICIAN: beam search over the Imagined-Gaussian coverage gain (N_b x N_d from params)."""
-    from .pipeline import plan_beam_search
-
     return plan_beam_search(state, params, return_beams)
 
 
 def plan_greedy(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
     """Greedy next-best view on the same gain: N_b = N_d = 1 whatever the params say."""
-    from .pipeline import plan_beam_search
-
     return plan_beam_search(state, params, return_beams, greedy=True)
 
 
 def plan_frontier(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
     """Frontier-based exploration: the moves to the nearest reachable pose that sees a frontier."""
-    from .frontier import frontier_path, frontier_reach
-    from .pipeline import collision_checker
-    from .gaussians import build_gaussians
-
     start = time.perf_counter()
     space = state.spec.action_space
     gaussians = build_gaussians(state.proxies, state.occupancy.predict(state.proxies))

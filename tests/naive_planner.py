@@ -24,7 +24,7 @@ from magician.service.gaussians import build_gaussians
 from magician.service.pipeline import obstacle_points
 from magician.service.proxies import ProxyPoints
 from magician.service.render import render_batch
-from magician.service.strategies import snap_to_space
+from magician.service.trajectory import snap_to_space
 
 
 @dataclass

@@ -1,0 +1,45 @@
+"""Pieces every strategy's reply shares: the action-space state of a pose, and the PlanResult."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Hashable
+
+import numpy as np
+
+from magician.schemas import ActionSpace, Beam, DroneGridSpace, PlanParams, PlanResult, PlanStats, PlanStatus
+
+if TYPE_CHECKING:
+    from .session_state import SessionState
+
+
+def snap_to_space(space: ActionSpace, T_wc: np.ndarray) -> Hashable:
+    """The action-space state closest to the camera-to-world pose ``T_wc``."""
+    if isinstance(space, DroneGridSpace):
+        return space.nearest_index(T_wc)
+    return space.state_of(T_wc)
+
+
+def plan_result(
+    state: "SessionState",
+    params: PlanParams,
+    poses: list[np.ndarray],
+    actions: list[str],
+    gains: list[float],
+    stats: PlanStats,
+    status: PlanStatus = PlanStatus.OK,
+    reason: str = "",
+    beams: list[Beam] | None = None,
+) -> PlanResult:
+    """Assemble the reply of a strategy; the fields every strategy fills the same way."""
+    return PlanResult(
+        status=status,
+        reason=reason,
+        strategy=state.spec.strategy,
+        poses=np.asarray(poses, dtype=np.float64).reshape(len(poses), 4, 4),
+        actions=actions,
+        gains=gains,
+        execute_steps=min(params.execute_steps, len(actions)),
+        plan_index=state.n_plans,
+        stats=stats,
+        beams=beams,
+    )
