@@ -3,6 +3,12 @@
 A move is rejected when its segment passes within ``radius`` of an obstacle point: an observed
 surface point or the centre of an occupied Imagined Gaussian. The test is exact point-to-segment
 distance on the candidates a KD-tree returns, so it never misses a point between samples.
+
+A move the robot was sent but did not make (its safety layer refused it) is evidence of an
+obstacle the map has not seen, usually a wall the camera was not facing. It blocks that segment
+both ways and adds a *refusal wall*: obstacle points on a square perpendicular to the move at its
+target, one move length either side. Without the wall the planner would find the same unseen wall
+again from every neighbouring pose (castle start 1: four refusals in a row along one wall).
 """
 
 from __future__ import annotations
@@ -16,8 +22,9 @@ class CollisionChecker:
     is known not to pass (moves it was sent but did not make), blocked both ways."""
 
     def __init__(self, points: np.ndarray, radius: float, blocked_segments: list[tuple[np.ndarray, np.ndarray]] = ()):
-        self.points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         self.radius = float(radius)
+        walls = [refusal_wall(a, b, self.radius) for a, b in blocked_segments]
+        self.points = np.concatenate([np.asarray(points, dtype=np.float64).reshape(-1, 3), *walls])
         self.tree = cKDTree(self.points) if len(self.points) else None
         self.blocked = {_segment_key(a, b) for a, b in blocked_segments}
         self.blocked |= {_segment_key(b, a) for a, b in blocked_segments}
@@ -51,6 +58,24 @@ class CollisionChecker:
             closer = d < np.linalg.norm(p - a, axis=1) - 1e-9
             free[k] = not bool(((d < self.radius) & closer).any())
         return free
+
+
+def refusal_wall(start: np.ndarray, target: np.ndarray, radius: float) -> np.ndarray:
+    """[K, 3] points every ``radius / 2`` metres (so no segment slips between them) on the square of
+    half-width ``|target - start|`` through ``target``, perpendicular to the move."""
+    start, target = np.asarray(start, dtype=np.float64), np.asarray(target, dtype=np.float64)
+    move = target - start
+    length = float(np.linalg.norm(move))
+    if length < 1e-9:
+        return np.zeros((0, 3))
+    axis = move / length
+    helper = np.eye(3)[int(np.argmin(np.abs(axis)))]
+    u = np.cross(axis, helper)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    steps = np.linspace(-length, length, int(np.ceil(2 * length / (radius / 2.0))) + 1)
+    a, b = np.meshgrid(steps, steps, indexing="ij")
+    return target + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
 
 
 def _segment_key(a: np.ndarray, b: np.ndarray) -> tuple:

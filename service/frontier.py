@@ -1,21 +1,23 @@
 """Frontier-based exploration (FBE): go to the nearest reachable frontier and look at it.
 
-A frontier proxy point is seen-free (carved) and has a never-seen lattice neighbour. The robot
-searches its action space breadth-first through moves the map allows (the same collision test as
-MAGICIAN's) for the nearest pose that sees frontier points within reach, and returns the moves
-there. There is no gain model: gains are reported as the number of frontier points the final
-pose sees, on that step only.
+A frontier proxy point is seen-free (carved) and has an unknown lattice neighbour: one neither
+carved nor, having been in a frustum, near the observed surface (its shell), so no ray has told
+anything about it (never in a frustum, or in one but hidden behind the surface, beyond its shell). "In a frustum" alone is not "seen": with a
+long sensor range a few frames put nearly every point in some frustum, and frontier exploration
+would stop at once. The robot searches its action space breadth-first through moves the map allows
+(the same collision test as MAGICIAN's; rotations count as moves) for the nearest pose it has not
+been at that sees enough frontier points within reach, and returns the moves there. Skipping visited poses is what keeps it from
+oscillating: a frontier that one pose sees but cannot resolve (it is occluded from there) would
+otherwise pull the robot back to that pose forever. There is no gain model: gains are 0.
 """
 
 from __future__ import annotations
 
 import math
-from collections import deque
 from typing import Any, Hashable
 
 import numpy as np
 import torch
-from scipy.spatial import cKDTree
 
 from magician.schemas import DroneGridSpace, Intrinsics
 
@@ -23,15 +25,30 @@ from .collision import CollisionChecker
 from .proxies import ProxyPoints
 from .search import state_key
 
-MAX_BFS_STATES = 5000
-"""Planar search budget: states explored before giving up on finding a frontier."""
+MAX_BFS_STATES = 20_000
+"""Search budget: states explored before giving up on finding a frontier (a 10 x 10 x 4 grid with
+5 x 10 orientations has 20,000)."""
+MIN_FRONTIER_FRACTION = 0.05
+"""A goal must see at least this fraction of the frontier points (at least one): the nearest pose
+that sees a single stray frontier point is not worth the trip."""
 
 
-def frontier_points(proxies: ProxyPoints) -> np.ndarray:
-    """[F, 3] world positions of carved proxies with at least one never-seen 6-neighbour."""
+def frontier_points(proxies: ProxyPoints, robot_positions: np.ndarray | None = None) -> np.ndarray:
+    """[F, 3] world positions of free proxies with at least one unknown 6-neighbour.
+
+    Free: carved, or in a lattice cell the camera has been in (``robot_positions`` [K, 3]): the
+    robot's own positions are known free even when its first frames saw almost nothing, so a
+    robot that starts looking at the void still has a frontier around itself."""
     nx, ny, nz = proxies.lattice_shape
-    free = proxies.carved.reshape(nx, ny, nz)
-    unknown = (~proxies.ever_in_view).reshape(nx, ny, nz)
+    carved = proxies.carved.clone()
+    if robot_positions is not None and len(robot_positions):
+        inside = proxies.bounds.contains(np.asarray(robot_positions, dtype=np.float64).reshape(-1, 3))
+        cells = proxies.cell_index(torch.as_tensor(np.asarray(robot_positions)[inside], dtype=torch.float32,
+                                                   device=proxies.device))
+        carved[(cells[:, 0] * ny + cells[:, 1]) * nz + cells[:, 2]] = True
+    free = carved.reshape(nx, ny, nz)
+    known_solid = proxies.ever_in_view & torch.isfinite(proxies.surface_distance)  # the surface's shell
+    unknown = (~carved & ~known_solid).reshape(nx, ny, nz)
     near_unknown = torch.zeros_like(unknown)
     for axis in range(3):
         for shift in (1, -1):
@@ -60,134 +77,94 @@ def count_in_view(points: np.ndarray, poses: np.ndarray, intrinsics: Intrinsics,
     return inside.sum(axis=1)
 
 
-def _drone_plan(space: DroneGridSpace, root: tuple, frontier: np.ndarray, checker: CollisionChecker,
-                intrinsics: Intrinsics, reach: float) -> tuple[list[tuple], list[str]] | None:
-    """States and actions from ``root`` to the nearest grid pose that sees the frontier."""
-    positions = space.positions()  # [nx, ny, nz, 3]
-    flat = positions.reshape(-1, 3)
-    blocked = np.zeros(len(flat), dtype=bool)
-    if checker.tree is not None:
-        blocked = np.array([bool(n) for n in checker.tree.query_ball_point(flat, checker.radius)])
-    # Only cells with a frontier point within reach can see one: test orientations there only.
-    near = cKDTree(frontier).query(flat, distance_upper_bound=reach)[0] < math.inf
-    orientations = [(ie, ia) for ie in range(space.n_elevation) for ia in range(space.n_azimuth)]
+def _bfs_plan(space: Any, root: Any, frontier: np.ndarray, checker: CollisionChecker, intrinsics: Intrinsics,
+              reach: float, visited: set, min_count: int) -> tuple[list, list[str]] | None | tuple[()]:
+    """Breadth-first over action-space states (every move costs one step, rotations included) to
+    the nearest unvisited state that sees at least ``min_count`` frontier points; of the states at
+    that depth, the one that sees the most (ties: BFS order, which follows the move order).
 
-    def best_orientation(cell: tuple) -> tuple[int, tuple[int, int]]:
-        poses = np.stack([space.pose((*cell, ie, ia)) for ie, ia in orientations])
-        counts = count_in_view(frontier, poses, intrinsics, reach)
-        k = int(np.argmax(counts))
-        return int(counts[k]), orientations[k]
-
-    start = tuple(root[:3])
-    parents: dict[tuple, tuple | None] = {start: None}
-    queue = deque([start])
-    moves = [m for m in space.MOVES if m[1] < 3]  # translations only
-    while queue:
-        cell = queue.popleft()
-        if near[np.ravel_multi_index(cell, space.shape[:3])]:
-            seen, orientation = best_orientation(cell)
-            if seen > 0 and not (cell == start and orientation == tuple(root[3:])):
-                return _drone_path(space, root, parents, cell, orientation)
-        steps = []
-        for _, axis, delta in moves:
-            nxt = list(cell)
-            nxt[axis] += delta
-            nxt = tuple(nxt)
-            if nxt in parents or not 0 <= nxt[axis] < space.shape[axis]:
-                continue
-            if blocked[np.ravel_multi_index(nxt, space.shape[:3])]:
-                continue
-            steps.append(nxt)
-        if steps:
-            a = np.repeat(space.position(*cell)[None], len(steps), axis=0)
-            b = np.stack([space.position(*s) for s in steps])
-            for nxt, ok in zip(steps, checker.segments_free(a, b)):
-                if ok and nxt not in parents:
-                    parents[nxt] = cell
-                    queue.append(nxt)
-    return None
-
-
-def _drone_path(space: DroneGridSpace, root: tuple, parents: dict, goal: tuple, orientation: tuple[int, int]):
-    cells = [goal]
-    while parents[cells[-1]] is not None:
-        cells.append(parents[cells[-1]])
-    cells.reverse()
-    label = {(axis, delta): name for name, axis, delta in space.MOVES}
-    states, actions = [], []
-    ie, ia = root[3], root[4]
-    for prev, cell in zip(cells, cells[1:]):
-        axis = next(i for i in range(3) if prev[i] != cell[i])
-        actions.append(label[(axis, cell[axis] - prev[axis])])
-        states.append((*cell, ie, ia))
-    while ie != orientation[0]:
-        delta = 1 if orientation[0] > ie else -1
-        ie += delta
-        actions.append(label[(3, delta)])
-        states.append((*goal, ie, ia))
-    n = space.n_azimuth
-    forward = (orientation[1] - ia) % n
-    delta = 1 if forward <= n - forward else -1
-    while ia != orientation[1]:
-        ia = (ia + delta) % n
-        actions.append(label[(4, delta)])
-        states.append((*goal, ie, ia))
-    return states, actions
-
-
-def _planar_plan(space: Any, root: tuple, frontier: np.ndarray, checker: CollisionChecker,
-                 intrinsics: Intrinsics, reach: float) -> tuple[list[tuple], list[str]] | None:
-    """Breadth-first over (x, y, yaw) states to the nearest one that sees the frontier."""
+    Returns (states, actions) from ``root``; None if the robot can move but no state qualifies;
+    ``()`` if it cannot move at all."""
     root_key = state_key(space, root)
-    parents: dict[Hashable, tuple[Hashable, str, tuple] | None] = {root_key: None}
-    states = {root_key: root}
+    parents: dict[Hashable, tuple[Hashable, str, Any] | None] = {root_key: None}
     layer = [root]
+    free_cache: dict[tuple, bool] = {}
+    moved = False
     while layer and len(parents) < MAX_BFS_STATES:
-        children: list[tuple[Hashable, tuple, str, tuple]] = []
+        children: list[tuple[Hashable, Any, str, Hashable, tuple]] = []
         for state in layer:
             key = state_key(space, state)
             for action, nxt in space.neighbours(state):
                 k = state_key(space, nxt)
-                if k not in parents and all(k != c[0] for c in children):
-                    children.append((k, nxt, action, key))
-        if not children:
-            return None
-        a = np.stack([space.pose(states[c[3]])[:3, 3] for c in children])
-        b = np.stack([space.pose(c[1])[:3, 3] for c in children])
-        free = checker.segments_free(a, b)
-        layer = []
-        for (k, nxt, action, parent), ok in zip(children, free):
-            if ok:
+                if k not in parents:
+                    children.append((k, nxt, action, key, (_cell(space, state), _cell(space, nxt))))
+        unknown = [c[4] for c in children if c[4] not in free_cache]
+        if unknown:
+            a = np.stack([_position(space, c[0]) for c in unknown]).reshape(-1, 3)
+            b = np.stack([_position(space, c[1]) for c in unknown]).reshape(-1, 3)
+            free_cache.update(zip(unknown, checker.segments_free(a, b).tolist()))
+        layer, keys = [], []
+        for k, nxt, action, parent, edge in children:
+            if free_cache[edge] and k not in parents:  # the first free way in, in BFS order
                 parents[k] = (parent, action, nxt)
-                states[k] = nxt
                 layer.append(nxt)
-        if layer:
-            counts = count_in_view(frontier, np.stack([space.pose(s) for s in layer]), intrinsics, reach)
-            hits = np.nonzero(counts > 0)[0]
-            if len(hits):
-                key = state_key(space, layer[int(hits[0])])
-                path_states, path_actions = [], []
-                while parents[key] is not None:
-                    parent, action, state = parents[key]
-                    path_states.append(state)
-                    path_actions.append(action)
-                    key = parent
-                return path_states[::-1], path_actions[::-1]
-    return None
+                keys.append(k)
+                moved |= edge[0] != edge[1]
+        if not layer:
+            break
+        fresh = np.array([k not in visited for k in keys])
+        if not fresh.any():
+            continue
+        counts = np.zeros(len(layer), dtype=np.int64)
+        counts[fresh] = count_in_view(frontier, np.stack([space.pose(s) for s, f in zip(layer, fresh) if f]),
+                                      intrinsics, reach)
+        if counts.max() >= min_count:
+            key = keys[int(np.argmax(counts))]
+            states, actions = [], []
+            while parents[key] is not None:
+                parent, action, state = parents[key]
+                states.append(state)
+                actions.append(action)
+                key = parent
+            return states[::-1], actions[::-1]
+    return None if moved or _has_rotation(space) else ()
+
+
+def _cell(space: Any, state: Any) -> tuple:
+    """The position part of a state (what a collision test depends on)."""
+    if isinstance(space, DroneGridSpace):
+        return tuple(int(i) for i in state[:3])
+    return (round(float(state[0]), 6), round(float(state[1]), 6))
+
+
+def _position(space: Any, cell: tuple) -> np.ndarray:
+    if isinstance(space, DroneGridSpace):
+        return space.position(*cell)
+    return np.array([cell[0], cell[1], space.camera_height])
+
+
+def _has_rotation(space: Any) -> bool:
+    return not isinstance(space, DroneGridSpace) or space.n_elevation * space.n_azimuth > 1
 
 
 def frontier_path(space: Any, root: Any, proxies: ProxyPoints, checker: CollisionChecker, intrinsics: Intrinsics,
-                  reach: float) -> tuple[str, list, list[str], int]:
-    """(status, states, actions, n_frontier): status is "ok", "explored" (no frontier left) or
-    "no_free_move" (no frontier reachable through free moves)."""
-    frontier = frontier_points(proxies)
+                  reach: float, visited: set | None = None,
+                  robot_positions: np.ndarray | None = None) -> tuple[str, list, list[str], int]:
+    """(status, states, actions, n_frontier): status is "ok", "explored" (no frontier left, or no
+    unvisited pose that sees one is reachable) or "no_free_move" (the robot cannot move at all).
+
+    ``visited``: :func:`~magician.service.search.state_key` of every pose the robot has been at
+    (the root counts as visited whether listed or not); none of them is a goal.
+    ``robot_positions``: [K, 3] camera centres so far (known free, see :func:`frontier_points`)."""
+    visited = set(visited or ()) | {state_key(space, root)}
+    frontier = frontier_points(proxies, robot_positions)
     if len(frontier) == 0:
         return "explored", [], [], 0
-    if isinstance(space, DroneGridSpace):
-        found = _drone_plan(space, tuple(root), frontier, checker, intrinsics, reach)
-    else:
-        found = _planar_plan(space, tuple(root), frontier, checker, intrinsics, reach)
-    if found is None or not found[1]:
+    min_count = max(1, math.ceil(MIN_FRONTIER_FRACTION * len(frontier)))
+    found = _bfs_plan(space, tuple(root), frontier, checker, intrinsics, reach, visited, min_count)
+    if found is None:  # the robot can move, but no pose in reach is worth going to
+        return "explored", [], [], len(frontier)
+    if not found or not found[1]:
         return "no_free_move", [], [], len(frontier)
     return "ok", found[0], found[1], len(frontier)
 

@@ -26,6 +26,15 @@ from .trajectory import plan_result, snap_to_space
 if TYPE_CHECKING:
     from .session_state import SessionState
 
+PLANNING_RENDER = {"t_stop": 1e-2, "dilation": 0.0}
+"""Renderer settings of the gain, where they differ from the 3DGS defaults of ``render_batch``.
+
+``t_stop``: a pixel ends once its transmittance would fall below 1 % (3DGS: 0.01 %): what is left
+could change a pixel's weighted novelty by at most 1 %, while the faint fragments behind were half
+of all blended ones. ``dilation``: no 0.3 px^2 low-pass; it is an anti-aliasing filter for training
+at full resolution, and at the planning resolution it only widened every footprint. Together they
+cut the render time of a plan by about a third on the castle benchmark (bench/plan_latency.py)."""
+
 
 def render_effects(
     gaussians: ImaginedGaussians, poses: np.ndarray, intrinsics: Intrinsics, d_th: float, max_range: float
@@ -37,7 +46,7 @@ def render_effects(
     c2w = torch.as_tensor(np.asarray(poses), dtype=torch.float32, device=gaussians.means.device)
     out = render_batch(
         gaussians.means, gaussians.opacities, gaussians.scale, c2w, intrinsics,
-        pixel_weight=lambda depth: depth_weight(depth, d_th, max_range), max_range=max_range,
+        pixel_weight=lambda depth: depth_weight(depth, d_th, max_range), max_range=max_range, **PLANNING_RENDER,
     )
     return split_view_effects(len(poses), out.contrib_view, out.contrib_gaussian, out.contrib_value,
                               out.seen_view, out.seen_gaussian)

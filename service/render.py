@@ -23,10 +23,10 @@ OpenCV camera frame (+X right, +Y down, +Z forward).
 * ``alpha_i(p) = min(0.99, o_i exp(-0.5 d^T Sigma2D^-1 d))``, ``d = pixel centre - (u, v)``; alphas
   below 1/255 are skipped (the footprint is the set of pixels where alpha >= 1/255).
 * Front to back in the order of z (ties by Gaussian index); T = 1 at first. For each Gaussian in
-  order: skip it if its alpha is skipped; if ``T (1 - alpha) < 1e-4`` the pixel is done (this
+  order: skip it if its alpha is skipped; if ``T (1 - alpha) < t_stop`` the pixel is done (this
   Gaussian is not blended and nothing after it is); else blend with weight ``alpha T`` and
-  ``T *= 1 - alpha``. (So T never falls below 1e-4: a pixel ends on the first Gaussian whose alpha
-  would take it there, as in 3DGS.)
+  ``T *= 1 - alpha``. (So T never falls below ``t_stop``: a pixel ends on the first Gaussian whose
+  alpha would take it there, as in 3DGS, whose ``t_stop`` is 1e-4, the default here.)
 * Per pixel: median depth ``D`` = z of the last Gaussian blended while the T before it was > 0.5
   (0 when nothing was blended); ``alpha = 1 - T_final``; novelty ``I = sum_i n_i alpha_i T_i`` for a
   per-Gaussian ``novelty`` vector (no background term: leftover transmittance is not novel).
@@ -83,7 +83,6 @@ ALPHA_MAX = 0.99
 ALPHA_MIN = 1.0 / 255.0
 LOG_ALPHA_MIN = math.log(ALPHA_MIN)
 T_STOP = 1e-4
-LOG_T_STOP = math.log(T_STOP)
 T_MEDIAN = 0.5
 LOG_T_MEDIAN = math.log(T_MEDIAN)
 PATCH_SIDES = (2, 4, 8, 16)
@@ -132,6 +131,7 @@ def render_batch(
     max_range: float = math.inf,
     dilation: float = 0.3,
     fov_clamp: Optional[float] = 1.3,
+    t_stop: float = T_STOP,
     method: str = "front_to_back",
     view_chunk: int = 64,
     chunk: int = 128,
@@ -153,6 +153,7 @@ def render_batch(
     dilation: added to the 2-D covariance diagonal, pixels^2 (the 3DGS low-pass filter).
     fov_clamp: widening of the image's angular extent at which the EWA Jacobian is clamped
         (3DGS uses 1.3); None for the unclamped Jacobian.
+    t_stop: early-termination transmittance in (0, 0.5) (3DGS: 1e-4; see the module docstring).
     method: "front_to_back" (default, fastest) or "tiles" (the 3DGS-style alternative).
     view_chunk: views rendered together; bounds memory (castle benchmark, 300 views: peak RSS
         growth 110-430 MB with 64, from 57 x 32 at 1 m spacing to 114 x 64 at 0.7 m).
@@ -160,6 +161,8 @@ def render_batch(
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+    if not 0.0 < t_stop < T_MEDIAN:
+        raise ValueError(f"t_stop must be in (0, {T_MEDIAN}), got {t_stop}")
     if not 1 <= view_chunk <= 1 << _VIEW_BITS:
         raise ValueError(f"view_chunk must be in [1, {1 << _VIEW_BITS}], got {view_chunk}")
     device = means.device
@@ -185,12 +188,12 @@ def render_batch(
         splats = project_gaussians(means, opacities, scale, views, intrinsics, blocks,
                                    near=near, max_range=max_range, dilation=dilation, fov_clamp=fov_clamp)
         if method == "front_to_back":
-            canvas, fragments, counters = composite_front_to_back(splats, views.shape[0], H, W,
+            canvas, fragments, counters = composite_front_to_back(splats, views.shape[0], H, W, t_stop=t_stop,
                                                                   chunk=chunk, growth=growth)
         else:
             from .render_tiles import composite_tiles  # the benchmark's alternative; imports this module
 
-            canvas, fragments, counters = composite_tiles(splats, views.shape[0], H, W)
+            canvas, fragments, counters = composite_tiles(splats, views.shape[0], H, W, t_stop=t_stop)
         part = resolve_outputs(splats, canvas, fragments, n_gaussians, H, W, novelty, pixel_weight)
         part.contrib_view += first
         part.seen_view += first
@@ -430,7 +433,7 @@ class Fragments:
 
 
 def composite_front_to_back(
-    splats: Splats, B: int, H: int, W: int, *, chunk: int = 128, growth: float = 1.25
+    splats: Splats, B: int, H: int, W: int, *, t_stop: float = T_STOP, chunk: int = 128, growth: float = 1.25
 ) -> tuple[Canvas, Fragments, dict]:
     """Composite B views' depth-sorted splats (H x W images) in lockstep windows of depth ranks.
 
@@ -484,7 +487,7 @@ def composite_front_to_back(
         if frag is None:
             continue
         counters["kept"] += frag[0].numel()
-        stores.append(_composite_window(splats, canvas, pair, rank, hi - lo_this, *frag))
+        stores.append(_composite_window(splats, canvas, pair, rank, hi - lo_this, math.log(t_stop), *frag))
     return canvas, Fragments.cat(stores, device), counters
 
 
@@ -557,7 +560,7 @@ def _window_fragments(splats, canvas, pair, x0, y0, box_w, box_h, corner_pixel, 
     return e, torch.cat(out_pix), torch.cat(out_idx)
 
 
-def _composite_window(splats, canvas, pair, rank, window, e, pix, idx):
+def _composite_window(splats, canvas, pair, rank, window, log_t_stop, e, pix, idx):
     """Blend one window's F fragments into ``canvas`` (T, live, depth updated in place).
 
     pair: [n] int32 splats of the window; rank: [n] int32 their depth rank in it, < ``window``;
@@ -587,10 +590,10 @@ def _composite_window(splats, canvas, pair, rank, window, e, pix, idx):
     seg_offset = torch.log(T_in).to(torch.float64) - (csum.index_select(0, starts) - log1m.index_select(0, starts))
     log_T_after = (csum + torch.repeat_interleave(seg_offset, counts)).to(torch.float32)
     log_T_before = log_T_after - log1m
-    # T decreases along a segment, so "blended" (T_after >= 1e-4) and "seen" (T_before > 0.5) are
+    # T decreases along a segment, so "blended" (T_after >= t_stop) and "seen" (T_before > 0.5) are
     # prefixes of it: count them per segment.
-    blended = log_T_after >= LOG_T_STOP
-    seen = log_T_before > LOG_T_MEDIAN  # implies blended: T_after >= 0.5 * 0.01
+    blended = log_T_after >= log_t_stop
+    seen = (log_T_before > LOG_T_MEDIAN) & blended
     zero = torch.zeros(1, dtype=torch.int32, device=pix.device)
     n_blended = _segment_counts(blended, starts, ends, zero)
     n_seen = _segment_counts(seen, starts, ends, zero)

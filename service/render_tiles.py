@@ -18,7 +18,7 @@ TILE_GAUSSIANS = 16
 """Splats composited per tile per round."""
 
 
-def composite_tiles(splats: Splats, B: int, H: int, W: int) -> tuple[Canvas, Fragments, dict]:
+def composite_tiles(splats: Splats, B: int, H: int, W: int, *, t_stop: float = T_STOP) -> tuple[Canvas, Fragments, dict]:
     """3DGS-style alternative: per-tile depth-ordered lists, 16 splats per tile per round, dense.
 
     A (splat, 4 x 4 tile) pair is made for every tile the footprint box touches; one stable sort by
@@ -84,12 +84,12 @@ def composite_tiles(splats: Splats, B: int, H: int, W: int) -> tuple[Canvas, Fra
         one_minus = 1.0 - alpha
         T_in = canvas.T.index_select(0, flat_pix).view(A, 1, -1)
         T_after = T_in * torch.cumprod(one_minus, dim=1)
-        # T_in >= 1e-4 always and skipped splats leave T unchanged, so "the pixel stopped at or
-        # before this slot" is just T_after < 1e-4 (T only decreases along the slots).
-        above = T_after >= T_STOP
+        # T_in >= t_stop always and skipped splats leave T unchanged, so "the pixel stopped at or
+        # before this slot" is just T_after < t_stop (T only decreases along the slots).
+        above = T_after >= t_stop
         blended = ok & above
         T_before = T_after / one_minus
-        seen = ok & (T_before > T_MEDIAN)  # implies blended
+        seen = blended & (T_before > T_MEDIAN)
         counters["kept"] += int(ok.sum())
         canvas.T.index_copy_(0, flat_pix, torch.where(above, T_after, T_in).amin(dim=1).view(-1))
         canvas.live.index_copy_(0, flat_pix, (live[:, 0] & above[:, -1]).view(-1))

@@ -19,6 +19,7 @@ from magician.schemas import Beam, PlanParams, PlanResult, PlanStats, PlanStatus
 from .frontier import frontier_path, frontier_reach
 from .gaussians import build_gaussians
 from .pipeline import collision_checker, plan_beam_search
+from .search import state_key
 from .trajectory import plan_result, snap_to_space
 
 if TYPE_CHECKING:
@@ -82,9 +83,11 @@ def plan_frontier(state: "SessionState", params: PlanParams, return_beams: bool 
     gaussians = build_gaussians(state.proxies, state.occupancy.predict(state.proxies))
     checker = collision_checker(state, gaussians)
     t_map = time.perf_counter()
+    visited = {state_key(space, snap_to_space(space, pose)) for pose in state.camera_poses}
     status, states, actions, n_frontier = frontier_path(
         space, snap_to_space(space, state.current_pose), state.proxies, checker, state.spec.planning_camera,
-        frontier_reach(space, state.spec.sensor_range),
+        frontier_reach(space, state.spec.sensor_range), visited,
+        np.array([pose[:3, 3] for pose in state.camera_poses]),
     )
     states, actions = states[: params.horizon], actions[: params.horizon]
     poses = [space.pose(s) for s in states]
@@ -93,11 +96,12 @@ def plan_frontier(state: "SessionState", params: PlanParams, return_beams: bool 
                       n_gaussians=len(gaussians), n_candidates=n_frontier)
     gains = [0.0] * len(actions)
     if status == "explored":
-        return plan_result(state, params, poses, actions, gains, stats, status=PlanStatus.EXPLORED,
-                           reason="no frontier left between seen-free and never-seen space")
+        reason = ("no frontier left between seen-free and unknown space" if n_frontier == 0 else
+                  f"{n_frontier} frontier points left, but no reachable pose the robot has not been at sees one")
+        return plan_result(state, params, poses, actions, gains, stats, status=PlanStatus.EXPLORED, reason=reason)
     if status == "no_free_move":
         return plan_result(state, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE,
-                           reason=f"{n_frontier} frontier points, none reachable through free moves")
+                           reason="every translation from here passes too close to a mapped obstacle")
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
     return plan_result(state, params, poses, actions, gains, stats,
                        reason=f"nearest of {n_frontier} frontier points is {len(actions)} moves away", beams=beams)

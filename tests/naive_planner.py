@@ -21,7 +21,7 @@ from magician.schemas import PlanParams, depth_to_points
 from magician.service.gain import depth_threshold, depth_weight
 from magician.service.collision import CollisionChecker
 from magician.service.gaussians import build_gaussians
-from magician.service.pipeline import obstacle_points
+from magician.service.pipeline import PLANNING_RENDER, obstacle_points
 from magician.service.proxies import ProxyPoints
 from magician.service.render import render_batch
 from magician.service.trajectory import snap_to_space
@@ -83,7 +83,7 @@ def naive_plan(state, frames, params: PlanParams):
                 out = render_batch(
                     gaussians.means, gaussians.opacities, gaussians.scale,
                     torch.as_tensor(pose[None], dtype=torch.float32), camera,
-                    novelty=beam.novelty, max_range=spec.sensor_range,
+                    novelty=beam.novelty, max_range=spec.sensor_range, **PLANNING_RENDER,
                 )
                 renders += 1
                 gain = float((depth_weight(out.depth, d_th, spec.sensor_range) * out.novelty).sum())

@@ -25,7 +25,7 @@ class ReferenceOutput:
     novelty: Optional[np.ndarray]  # [B, H, W]
     contrib: dict  # (view, gaussian) -> c_i(b), for every pair blended at least once
     seen: set  # (view, gaussian) pairs blended with T before > 0.5
-    stopped: np.ndarray  # [B, H, W] bool: the pixel ended on the T * (1 - alpha) < 1e-4 rule
+    stopped: np.ndarray  # [B, H, W] bool: the pixel ended on the T * (1 - alpha) < t_stop rule
 
 
 def reference_render(
@@ -41,6 +41,7 @@ def reference_render(
     max_range: float = math.inf,
     dilation: float = 0.3,
     fov_clamp: Optional[float] = 1.3,
+    t_stop: float = 1e-4,
 ) -> ReferenceOutput:
     means = np.asarray(means, dtype=np.float64).reshape(-1, 3)
     opacities = np.asarray(opacities, dtype=np.float64).reshape(-1)
@@ -88,7 +89,7 @@ def reference_render(
                 novelty_sum = 0.0
                 for k in np.nonzero(alpha >= 1.0 / 255.0)[0]:  # the others are skipped
                     a = alpha[k]
-                    if T * (1.0 - a) < 1e-4:
+                    if T * (1.0 - a) < t_stop:
                         stopped[b, py, px] = True
                         break
                     gaussian = int(front[k])

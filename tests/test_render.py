@@ -107,6 +107,28 @@ def test_matches_reference_with_other_options(method):
 
 
 @pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("seed", (1, 2))
+def test_matches_reference_with_the_planning_settings(method, seed):
+    """The planner's early stop (T < 1e-2) and no dilation: more pixels end early, on both paths."""
+    means, opacities, c2w, novelty = random_scene(seed, n=200)
+    kwargs = dict(novelty=novelty, pixel_weight=weight, dilation=0.0, t_stop=1e-2)
+    out = render_batch(means, opacities, SCALE, c2w, INTRINSICS, method=method, chunk=16, **kwargs)
+    ref = reference_render(means.numpy(), opacities.numpy(), SCALE, c2w.numpy(), INTRINSICS, **kwargs)
+    default = reference_render(means.numpy(), opacities.numpy(), SCALE, c2w.numpy(), INTRINSICS, novelty=novelty.numpy(),
+                               pixel_weight=weight, dilation=0.0)
+    assert ref.stopped.sum() > default.stopped.sum(), "the earlier stop must end more pixels"
+    assert len(ref.contrib) < len(default.contrib)
+    assert_matches_reference(out, ref)
+
+
+def test_t_stop_is_validated():
+    means, opacities, c2w, _ = random_scene(0, n=20)
+    for bad in (0.0, 0.5, -1.0):
+        with pytest.raises(ValueError, match="t_stop"):
+            render_batch(means, opacities, SCALE, c2w, INTRINSICS, t_stop=bad)
+
+
+@pytest.mark.parametrize("method", METHODS)
 def test_off_axis_close_gaussians_are_anisotropic_and_exact(method):
     """Gaussians close to the camera near the image corners: strongly stretched EWA ellipses."""
     c2w = torch.tensor(pose_from_angles([0.0, 0.0, 1.0], 0.0, 0.0)[None], dtype=torch.float32)

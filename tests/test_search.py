@@ -89,6 +89,24 @@ def test_collision_checker_is_exact_between_samples_and_ignores_rotations():
     assert checker.segments_free(np.array([[5.0, 0.29, 0.0]]), np.array([[5.0, 0.29, 0.0]]))[0]  # rotation in place
 
 
+def test_a_refused_move_blocks_the_same_move_from_neighbouring_poses_only():
+    start, target = np.array([0.0, 0.0, 0.0]), np.array([-2.0, 0.0, 0.0])
+    checker = CollisionChecker(np.zeros((0, 3)), radius=0.5, blocked_segments=[(start, target)])
+    moves = {  # (start, end) -> free?
+        ((0, 0, 0), (-2, 0, 0)): False,  # the refused move
+        ((-2, 0, 0), (0, 0, 0)): False,  # and back
+        ((0, 2, 0), (-2, 2, 0)): False,  # the same move one step to the side: the same unseen wall
+        ((0, 0, 2), (-2, 0, 2)): False,  # one step up
+        ((0, 0, 0), (0, 2, 0)): True,  # along the wall
+        ((0, 0, 0), (2, 0, 0)): True,  # away from it
+        ((0, 0, 0), (0, 0, -2)): True,
+        ((0, 5, 0), (-2, 5, 0)): True,  # far enough to the side
+    }
+    starts = np.array([a for a, _ in moves], dtype=float)
+    ends = np.array([b for _, b in moves], dtype=float)
+    assert checker.segments_free(starts, ends).tolist() == list(moves.values())
+
+
 def test_planar_states_are_keyed_modulo_a_full_turn():
     space = PlanarSpace(area=Box(min=(0, 0, 0), max=(5, 5, 1)), turn_deg=90)
     assert state_key(space, (1.0, 2.0, 0.0)) == state_key(space, (1.0, 2.0, 2 * np.pi))
