@@ -14,6 +14,9 @@ from typing import Callable, Optional
 import numpy as np
 import trimesh
 
+from .procedural import PartsScene, parts_of_mesh
+from .procedural_indoor import indoor_floor
+from .procedural_outdoor import amphitheatre, bridge, cathedral, fortress, lattice_tower, statue
 from .scene_spec import SceneSpec, auto_spec
 
 # ---------------------------------------------------------------- primitives
@@ -116,8 +119,46 @@ def castle_scene(seed: int = 0) -> trimesh.Trimesh:
     return mesh
 
 
-BUILTIN_SCENES: dict[str, Callable[[int], trimesh.Trimesh]] = {"castle": castle_scene}
-"""Procedural scenes by name: ``BUILTIN_SCENES[name](seed) -> mesh``."""
+def castle_parts(seed: int = 0) -> PartsScene:
+    """The castle as its watertight parts (same mesh, same hash), for an exact inside test."""
+    return parts_of_mesh(castle_scene(seed), "castle")
+
+
+def _indoor(level: str) -> Callable[[int], PartsScene]:
+    def make(seed: int = 0) -> PartsScene:
+        return indoor_floor(seed, level=level)
+
+    make.__name__, make.__doc__ = f"indoor_{level}", indoor_floor.__doc__
+    return make
+
+
+PROCEDURAL_SCENES: dict[str, Callable[[int], PartsScene]] = {
+    "castle": castle_parts,
+    "fortress": fortress,
+    "cathedral": cathedral,
+    "bridge": bridge,
+    "lattice_tower": lattice_tower,
+    "amphitheatre": amphitheatre,
+    "statue": statue,
+    **{f"indoor_{level}": _indoor(level) for level in ("simple", "normal", "hard", "insane")},
+}
+"""Procedural scenes by name as unions of watertight parts: ``PROCEDURAL_SCENES[name](seed)``
+gives a :class:`~.procedural.PartsScene` (its ``.mesh``, an exact ``.contains``, indoor or outdoor)."""
+
+
+def _mesh_of(make: Callable[[int], PartsScene]) -> Callable[[int], trimesh.Trimesh]:
+    def build(seed: int = 0) -> trimesh.Trimesh:
+        return make(seed).mesh
+
+    build.__name__, build.__doc__ = make.__name__, make.__doc__
+    return build
+
+
+BUILTIN_SCENES: dict[str, Callable[[int], trimesh.Trimesh]] = {"castle": castle_scene} | {
+    name: _mesh_of(make) for name, make in PROCEDURAL_SCENES.items() if name != "castle"
+}
+"""Procedural scenes by name: ``BUILTIN_SCENES[name](seed) -> mesh``. Indoor meshes say so in
+``mesh.metadata`` (``kind``, ``robot``, ``floor_z``, ``ceiling_z``, ``camera_height``)."""
 
 
 # ---------------------------------------------------------------- mesh files
