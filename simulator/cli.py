@@ -15,7 +15,8 @@ log = logging.getLogger("magician.simulator")
 def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
     """Arguments shared by ``magician-sim run`` and ``magician demo``."""
     parser.add_argument("--scene", default="castle",
-                        help="built-in scene name (castle) or the path of any OBJ/GLB/PLY/STL mesh (default: %(default)s)")
+                        help="built-in scene name (castle), the path of any OBJ/GLB/PLY/STL mesh, or a MACARONS / "
+                        "Macarons++ scene folder holding a mesh and settings.json (default: %(default)s)")
     parser.add_argument("--up-axis", choices=("z", "y"), default="z",
                         help="up axis of a mesh file; many OBJ and all glTF files are Y-up (default: %(default)s)")
     parser.add_argument("--spec", default=None,
@@ -29,6 +30,10 @@ def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
     parser.add_argument("--beam-width", type=int, default=None, help="beam width N_b (default: the planner's)")
     parser.add_argument("--execute-steps", type=int, default=None, help="moves executed per plan N_f (default: 1)")
     parser.add_argument("--plan-timeout", type=float, default=120.0, help="seconds to wait for one plan (default: %(default)s)")
+    parser.add_argument("--pose-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("METRES", "DEGREES"),
+                        help="Gaussian noise on the poses the planner receives: translation sigma per axis and "
+                        "rotation sigma about a random axis, e.g. 0.5 3 as in the paper's supplementary B.3 "
+                        "(the robot and the coverage use the true pose; default: none)")
     parser.add_argument("--cache-dir", default=None, help="ground-truth cache folder (default: ~/.cache/magician)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -49,11 +54,28 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--out", default="runs/episode", help="output folder (default: %(default)s)")
     run.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the daemon (default: %(default)s)")
 
-    spec = sub.add_parser("spec", help="write the scene spec of a scene (edit it, pass it back with --spec)")
-    spec.add_argument("--scene", default="castle")
-    spec.add_argument("--up-axis", choices=("z", "y"), default="z")
-    spec.add_argument("--seed", type=int, default=0)
-    spec.add_argument("--out", default=None, help="JSON file to write (default: print)")
+    spec = sub.add_parser(
+        "spec", help="write the scene spec of a scene (edit it, pass it back with --spec)",
+        description="Print or write a scene's spec as JSON. Without --robot it is the spec a run would use "
+        "(a spec file beside the mesh, a MACARONS folder's settings.json converted, or a generated one); "
+        "with --robot a fresh one is generated for that robot from the mesh and --seed.")
+    spec.add_argument("scene_path", nargs="?", default=None, metavar="SCENE",
+                      help="built-in scene name, mesh file or MACARONS folder (same as --scene)")
+    spec.add_argument("--scene", default=None, help="same as SCENE (default: castle)")
+    spec.add_argument("--up-axis", choices=("z", "y"), default="z", help="up axis of a mesh file (default: %(default)s)")
+    spec.add_argument("--seed", type=int, default=0, help="seed of the scene and of the start poses (default: %(default)s)")
+    spec.add_argument("-o", "--out", default=None, help="JSON file to write (default: print)")
+    spec.add_argument("--robot", choices=("drone", "planar"), default=None,
+                      help="generate a spec for this robot: drone grid around the scene, or a wheeled robot on "
+                      "the free floor of an indoor mesh")
+    spec.add_argument("--clearance", type=float, default=0.5, help="drone: metres kept from surfaces (default: %(default)s)")
+    spec.add_argument("--camera-height", type=float, default=None,
+                      help="planar: camera z in the world, metres (default: floor height + 1.2)")
+    spec.add_argument("--robot-radius", type=float, default=0.3,
+                      help="planar: metres the camera centre keeps from surfaces along every move (default: %(default)s)")
+    spec.add_argument("--step", type=float, default=0.5, help="planar: forward move, metres (default: %(default)s)")
+    spec.add_argument("--turn-deg", type=float, default=30.0, help="planar: turn angle, degrees (default: %(default)s)")
+    spec.add_argument("--pitch-deg", type=float, default=0.0, help="planar: camera elevation, degrees (default: %(default)s)")
     for p in (run, spec):
         p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
     return parser
@@ -65,9 +87,10 @@ def prepare_scene(args):
     from .scenes import load_scene
 
     scene = load_scene(args.scene, up_axis=args.up_axis, seed=args.seed, spec_path=args.spec)
-    if not 0 <= args.start < len(scene.spec.start_indices):
+    n_starts = scene.spec.n_starts
+    if not 0 <= args.start < n_starts:
         raise SystemExit(f"--start {args.start} is out of range: scene {scene.name} has "
-                         f"{len(scene.spec.start_indices)} start poses (0..{len(scene.spec.start_indices) - 1})")
+                         f"{n_starts} start poses (0..{n_starts - 1})")
     gt = visible_surface(scene, cache_dir=args.cache_dir, progress=not args.no_progress)
     return scene, gt
 
@@ -77,7 +100,8 @@ def episode_config(args):
 
     return EpisodeConfig(steps=args.steps, start=args.start, strategy=args.strategy, seed=args.seed,
                          horizon=args.horizon, beam_width=args.beam_width, execute_steps=args.execute_steps,
-                         plan_timeout=args.plan_timeout)
+                         plan_timeout=args.plan_timeout, pose_noise_m=args.pose_noise[0],
+                         pose_noise_deg=args.pose_noise[1])
 
 
 def write_outputs(result, scene, out: str | Path) -> tuple[Path, Path]:
@@ -86,8 +110,9 @@ def write_outputs(result, scene, out: str | Path) -> tuple[Path, Path]:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     result.save(out / "result.json")
-    png = plot_episode(result, scene.mesh, out / "episode.png", bounds=scene.spec.bounds,
-                       camera_box=scene.spec.camera_box)
+    spec = scene.spec
+    png = plot_episode(result, scene.mesh, out / "episode.png", bounds=spec.bounds,
+                       camera_box=spec.planar.area if spec.robot == "planar" else spec.camera_box)
     return out / "result.json", png
 
 
@@ -109,19 +134,56 @@ def episode_rows(result, scene) -> list[tuple[str, str]]:
     ]
 
 
+def _scene_mesh(name: str, up_axis: str, seed: int):
+    """(scene name, Z-up mesh) of a built-in scene, a MACARONS folder or a mesh file; no spec."""
+    from .macarons import is_macarons_folder, load_macarons_scene
+    from .scenes import BUILTIN_SCENES, load_mesh
+
+    if name in BUILTIN_SCENES:
+        return name, BUILTIN_SCENES[name](seed)
+    if is_macarons_folder(name):
+        scene = load_macarons_scene(name)
+        return scene.name, scene.mesh
+    if not Path(name).is_file():
+        raise ValueError(f"{name!r} is neither a built-in scene ({', '.join(sorted(BUILTIN_SCENES))}), "
+                         "a mesh file nor a MACARONS scene folder")
+    return Path(name).stem, load_mesh(name, up_axis=up_axis)
+
+
+def write_spec(args) -> int:
+    """``magician-sim spec``: print or write the scene's spec (generated afresh with ``--robot``)."""
+    import json
+
+    from .scene_spec import auto_spec
+    from .scenes import load_scene
+
+    if args.scene_path and args.scene and args.scene_path != args.scene:
+        raise SystemExit(f"two scenes given: {args.scene_path!r} and --scene {args.scene!r}")
+    name = args.scene_path or args.scene or "castle"
+    try:
+        if args.robot is None:
+            spec = load_scene(name, up_axis=args.up_axis, seed=args.seed).spec
+        else:
+            scene_name, mesh = _scene_mesh(name, args.up_axis, args.seed)
+            spec = auto_spec(mesh, scene_name, seed=args.seed, clearance=args.clearance, robot=args.robot,
+                             camera_height=args.camera_height, robot_radius=args.robot_radius, step=args.step,
+                             turn_deg=args.turn_deg, pitch_deg=args.pitch_deg)
+    except ValueError as exc:
+        print(f"magician-sim spec: {exc}", file=sys.stderr)
+        return 2
+    if args.out:
+        spec.save(args.out)
+        print(f"wrote {args.out}")
+    else:
+        print(json.dumps(spec.model_dump(mode="json"), indent=2))
+    return 0
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.command == "spec":
-        from .scenes import load_scene
-
-        scene = load_scene(args.scene, up_axis=args.up_axis, seed=args.seed)
-        if args.out:
-            scene.spec.save(args.out)
-            print(f"wrote {args.out}")
-        else:
-            print(scene.spec.model_dump_json(indent=2))
-        return 0
+        return write_spec(args)
 
     from magician.client import PlannerClient, PlannerError
 

@@ -3,6 +3,10 @@
 Per step the robot captures a depth frame, sends it with its pose over the client SDK, asks for a
 plan, and executes the first ``execute_steps`` moves that the true mesh allows. Coverage is measured
 here, on the simulator side, against the visible-surface ground truth; the planner never sees it.
+
+The robot executes a plan's *actions* from its true state (as a real robot executes commands), so
+with pose noise (``pose_noise_m`` / ``pose_noise_deg``, supplementary B.3) the planner plans from
+the noisy pose it was told while the robot moves, senses and is scored at its true pose.
 """
 
 from __future__ import annotations
@@ -16,10 +20,10 @@ from typing import Optional
 import numpy as np
 
 from magician.client import PlannerClient
-from magician.schemas import PlannerOptions, PlanParams, PlanStatus, SessionSpec, depth_to_points
+from magician.schemas import ActionSpace, DroneGridSpace, PlannerOptions, PlanParams, PlanStatus, SessionSpec, depth_to_points
 
 from .metrics import CoverageTracker, auc, final_coverage
-from .robot import Robot
+from .pose_noise import PoseNoise
 from .scenes import Scene
 from .sensor import DepthSensor, RayCaster
 
@@ -37,6 +41,8 @@ class EpisodeConfig:
     observe_timeout: float = 30.0
     planning_scale: Optional[float] = None  # planning resolution relative to the sensor's (default 1/8)
     proxy_density: Optional[float] = None  # proxy points relative to the planner's default
+    pose_noise_m: float = 0.0  # sigma of the translation noise on the poses the planner receives, metres per axis
+    pose_noise_deg: float = 0.0  # sigma of the rotation noise (random axis) on those poses, degrees
 
 
 @dataclass
@@ -105,9 +111,12 @@ def run_episode(
     spec = scene.spec
     caster = RayCaster(scene.mesh)  # one BVH shared by the sensor and the robot's safety layer
     sensor = DepthSensor(scene.mesh, max_range=spec.sensor_range, caster=caster)
-    robot = Robot(scene.mesh, clearance=spec.robot_clearance, caster=caster)
+    robot = spec.make_robot(scene.mesh, caster=caster)
     tracker = CoverageTracker(gt_points, spec.coverage_epsilon)
     session_spec = session_spec_for(scene, config, sensor)
+    space = session_spec.action_space
+    # Seeded by (seed, start): reproducible, and the same for every strategy on the same start.
+    noise = PoseNoise(config.pose_noise_m, config.pose_noise_deg, seed=(config.seed, config.start))
 
     pose = spec.start_pose(config.start)
     poses, actions, statuses = [pose], [], []
@@ -118,7 +127,7 @@ def run_episode(
         def capture() -> float:
             depth = sensor.render(pose)
             t0 = time.perf_counter()
-            session.observe(depth, pose, timeout=config.observe_timeout)
+            session.observe(depth, noise(pose), timeout=config.observe_timeout)
             observe_times.append(time.perf_counter() - t0)
             return tracker.update(depth_to_points(depth, sensor.intrinsics, pose, spec.sensor_range))
 
@@ -137,11 +146,14 @@ def run_episode(
                 actions.append(f"hold:{plan.status.value}")
                 bar.update(1)
                 continue
-            for target, action in list(zip(plan.poses, plan.actions))[: plan.execute_steps]:
+            for action in plan.actions[: plan.execute_steps]:
                 if len(coverage) > config.steps:
                     break
-                if robot.try_move(pose, target):
-                    pose = np.asarray(target)
+                target = execute_action(space, pose, action)
+                if target is None:
+                    robot.refused_moves += 1  # the action does not exist at the true pose (noise misled the plan)
+                if target is not None and robot.try_move(pose, target):
+                    pose = target
                     actions.append(action)
                     coverage.append(capture())
                 else:
@@ -174,4 +186,26 @@ def run_episode(
         observe_times_s=observe_times,
         wall_time_s=time.perf_counter() - t_begin,
         n_gt_points=int(len(gt_points)),
+        extra={"pose_noise_m": config.pose_noise_m, "pose_noise_deg": config.pose_noise_deg} if noise.enabled else {},
     )
+
+
+def snap_to_space(space: ActionSpace, T_wc: np.ndarray):
+    """The action-space state of a pose: the drone's nearest grid index, the planar (x, y, yaw)."""
+    if isinstance(space, DroneGridSpace):
+        return space.nearest_index(T_wc)
+    return space.state_of(T_wc)
+
+
+def execute_action(space: ActionSpace, T_wc: np.ndarray, action: str) -> Optional[np.ndarray]:
+    """The pose [4, 4] that ``action`` reaches from the true pose ``T_wc``, or ``None`` when that
+    action does not exist there (off the drone grid, forward out of the planar area).
+
+    Without pose noise this is exactly the pose the planner planned (both sides apply the same
+    action space to the same pose); with noise the planner planned from the pose it was told.
+    """
+    state = snap_to_space(space, T_wc)
+    for label, new_state in space.neighbours(state):
+        if label == action:
+            return space.pose(new_state)
+    return None

@@ -2,8 +2,10 @@
 
 Instead of sampling the whole mesh surface (which would count faces nobody can see, such as the
 inside of a wall or a face pressed against another), render depth from every accessible viewpoint
-of the scene's pose grid, back-project it, keep the points inside the scene bounds and thin them to
-one point per ``gt_voxel_size`` voxel. Only surfaces that some allowed camera can see count.
+of the scene's robot (the drone's pose grid, or the planar robot's reachable free floor x
+headings; see :func:`accessible_poses`), back-project it, keep the points inside the scene bounds
+and thin them to one point per ``gt_voxel_size`` voxel. Only surfaces that some allowed camera can
+see count.
 
 Rendering uses a reduced resolution (default 1/8 of 456x256, i.e. 57x32): the result is thinned
 to one point per voxel anyway, and with every grid position times every orientation each visible
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -29,8 +32,8 @@ from tqdm import tqdm
 
 from magician.schemas import DEFAULT_SENSOR_INTRINSICS, Intrinsics, depth_to_points
 
-from .robot import Robot
-from .scene_spec import SceneSpec
+from .robot import PlanarRobot, Robot
+from .scene_spec import SceneSpec, free_floor
 from .sensor import DepthSensor, RayCaster
 
 if TYPE_CHECKING:
@@ -53,7 +56,15 @@ def default_cache_dir() -> Path:
 
 
 def accessible_poses(spec: SceneSpec, robot: Robot) -> np.ndarray:
-    """Every free grid position x every orientation of the spec's action space, [N, 4, 4] float64."""
+    """Every pose the spec's robot can take, as seen by the ground truth, [N, 4, 4] float64.
+
+    Drone: every free grid position x every orientation of the grid. Planar: the free floor
+    (:func:`~magician.simulator.scene_spec.free_floor`: ``robot_radius`` clear, a floor below) on
+    a grid of spacing ``step`` over the area at the camera height, restricted to the places the
+    robot can drive to from a start, x ``360 / turn_deg`` (rounded up) headings at the spec's pitch.
+    """
+    if spec.robot == "planar":
+        return _planar_poses(spec, robot)
     space = spec.action_space()
     positions = space.positions().reshape(-1, 3)
     free = positions[robot.positions_are_free(positions)]
@@ -61,11 +72,36 @@ def accessible_poses(spec: SceneSpec, robot: Robot) -> np.ndarray:
     rotations = np.stack([
         space.pose((0, 0, 0, ie, ia))[:3, :3] for ie in range(space.n_elevation) for ia in range(space.n_azimuth)
     ])
-    poses = np.zeros((len(free) * len(rotations), 4, 4))
+    return _poses_at(free, rotations)
+
+
+def _poses_at(positions: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """Every position [P, 3] with every rotation [R, 3, 3]: poses [P * R, 4, 4], position-major."""
+    poses = np.zeros((len(positions) * len(rotations), 4, 4))
     poses[:, 3, 3] = 1.0
-    poses[:, :3, :3] = np.tile(rotations, (len(free), 1, 1))
-    poses[:, :3, 3] = np.repeat(free, len(rotations), axis=0)
+    poses[:, :3, :3] = np.tile(rotations, (len(positions), 1, 1))
+    poses[:, :3, 3] = np.repeat(positions, len(rotations), axis=0)
     return poses
+
+
+def _planar_poses(spec: SceneSpec, robot: Robot) -> np.ndarray:
+    if not isinstance(robot, PlanarRobot):
+        raise ValueError(f"a planar spec needs a PlanarRobot safety layer, got {type(robot).__name__}")
+    planar = spec.planar
+    space = spec.action_space()
+    nodes, labels = free_floor(robot, planar.area, planar.camera_height, planar.step)
+    # A start reaches the component of any nearby node it can drive to in a straight line.
+    reached: set[int] = set()
+    for k in range(spec.n_starts):
+        here = spec.start_pose(k)[:3, 3]
+        near = np.flatnonzero(np.linalg.norm(nodes - here, axis=1) <= 1.5 * planar.step)
+        if len(near):
+            ok = robot.segments_are_free(np.repeat(here[None], len(near), axis=0), nodes[near])
+            reached.update(int(label) for label in labels[near[ok]])
+    keep = nodes[np.isin(labels, sorted(reached))]
+    n_yaws = planar.n_yaws()
+    rotations = np.stack([space.pose((0.0, 0.0, 2.0 * math.pi * k / n_yaws))[:3, :3] for k in range(n_yaws)])
+    return _poses_at(keep, rotations)
 
 
 class VoxelThinner:
@@ -142,11 +178,12 @@ def compute_visible_surface(
 ) -> np.ndarray:
     """Ground-truth points [M, 3] float32 of ``mesh`` seen from all accessible poses (no cache)."""
     caster = RayCaster(mesh)
-    robot = Robot(mesh, clearance=spec.robot_clearance, caster=caster)
+    robot = spec.make_robot(mesh, caster=caster)
     sensor = DepthSensor(mesh, intrinsics, max_range=spec.sensor_range, caster=caster)
     poses = accessible_poses(spec, robot)
     if len(poses) == 0:
-        raise ValueError(f"scene {spec.name!r}: no grid position is collision-free, nothing can be seen")
+        where = "free floor place reachable from a start" if spec.robot == "planar" else "grid position"
+        raise ValueError(f"scene {spec.name!r}: no {where} is collision-free, nothing can be seen")
     bounds = spec.bounds
     thinner = VoxelThinner(np.asarray(bounds.min), bounds.extent, spec.gt_voxel_size)
     with tqdm(total=len(poses), desc=f"ground truth {spec.name}", unit="view", disable=not progress) as bar:
@@ -159,12 +196,15 @@ def compute_visible_surface(
 
 
 def _cache_key(scene_hash: str, spec: SceneSpec, resolution_scale: float) -> str:
-    """Hash of everything the ground truth depends on (not the start poses or epsilon)."""
-    fields = spec.model_dump(
-        mode="json",
-        include={"bounds", "camera_box", "nx", "ny", "nz", "n_elevation", "n_azimuth",
-                 "sensor_range", "gt_voxel_size", "robot_clearance"},
-    )
+    """Hash of everything the ground truth depends on (not epsilon; not the drone's start poses)."""
+    if spec.robot == "planar":  # the starts matter: they decide which floor regions are reachable
+        fields = spec.model_dump(mode="json", include={"bounds", "robot", "planar", "sensor_range", "gt_voxel_size"})
+    else:
+        fields = spec.model_dump(
+            mode="json",
+            include={"bounds", "camera_box", "nx", "ny", "nz", "n_elevation", "n_azimuth", "elevation_min_deg",
+                     "elevation_max_deg", "sensor_range", "gt_voxel_size", "robot_clearance"},
+        )
     blob = json.dumps({"v": CACHE_VERSION, "mesh": scene_hash, "spec": fields, "scale": resolution_scale}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]
 
