@@ -50,6 +50,12 @@ class PlanParams(WireModel):
     beam_width: int = Field(default=10, ge=1, le=256, description="N_b: beams kept after each depth")
     horizon: int = Field(default=10, ge=1, le=200, description="N_d: look-ahead steps of a trajectory")
     execute_steps: int = Field(default=1, ge=1, le=200, description="N_f: steps the robot should execute before replanning")
+    discount: float = Field(
+        default=0.7, gt=0.0, le=1.0,
+        description="gamma: a trajectory scores sum_i gamma^(i-1) G(c_i); 1 = the paper's plain sum, which lets "
+        "replanning postpone the best view step after step (castle start 1, 30 steps: AUC 0.14 at 1, 0.25 at 0.9, "
+        "0.35 at 0.7, 0.32 at 0.5)",
+    )
     explored_fraction: float = Field(
         default=0.02, ge=0.0, le=1.0,
         description="status 'explored' once the best accumulated gain falls below this fraction of the first plan's",
@@ -243,6 +249,8 @@ class PlanStats(WireModel):
 
 
 class Beam(WireModel):
+    """One final beam of a search: its poses, actions and score (the discounted accumulated gain)."""
+
     poses: NDArray
     actions: list[str]
     gain: float

@@ -21,7 +21,7 @@ from .gain import ViewEffect, depth_threshold, depth_weight, split_view_effects
 from .gaussians import ImaginedGaussians, build_gaussians
 from .render import render_batch
 from .search import beam_search
-from .trajectory import plan_result, snap_to_space
+from .trajectory import plan_result, snap_to_space, visited_keys
 
 if TYPE_CHECKING:
     from .session_state import SessionState
@@ -93,7 +93,7 @@ def plan_beam_search(state: "SessionState", params: PlanParams, return_beams: bo
     result = beam_search(
         space, snap_to_space(space, state.current_pose), gaussians.novelty,
         lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range),
-        checker, beam_width, horizon,
+        checker, beam_width, horizon, frozenset(visited_keys(space, state.camera_poses)), params.discount,
     )
     best = result.best
     stats = PlanStats(

@@ -5,6 +5,11 @@ the Gaussians that view sees stop being novel for that child only (so a path nev
 surface twice). Every distinct pose is rendered once per plan, through the ``evaluate`` callback,
 in one batch per depth, and its :class:`~magician.service.gain.ViewEffect` is shared by all beams
 that reach it.
+
+As in the official code, a beam does not step onto a pose the robot has already been at while it
+has another free move: receding-horizon replanning otherwise dithers (go, replan, come back),
+since each new frame reshuffles the imagined gains. Poses imagined earlier in the same beam may be
+revisited; they just score little, their Gaussians being no longer novel for that beam.
 """
 
 from __future__ import annotations
@@ -96,9 +101,11 @@ def _position(space: Any, state: Any) -> np.ndarray:
     return np.array([state[0], state[1], space.camera_height])
 
 
-def expand(space: Any, beams: Sequence[BeamPath], checker: CollisionChecker | None) -> tuple[list[tuple[int, str, Any]], int]:
-    """All collision-free children of ``beams`` as (beam rank, action, state), in deterministic order
-    (beam rank, then the action space's move order); also the number rejected."""
+def expand(space: Any, beams: Sequence[BeamPath], checker: CollisionChecker | None,
+           visited: frozenset = frozenset()) -> tuple[list[tuple[int, str, Any]], int]:
+    """The collision-free children of ``beams`` as (beam rank, action, state), in deterministic order
+    (beam rank, then the action space's move order), and the number rejected by the checker. Of a
+    beam's free children, those at ``visited`` state keys are dropped if any other is left."""
     children: list[tuple[int, str, Any]] = []
     starts, ends = [], []
     for rank, beam in enumerate(beams):
@@ -107,10 +114,14 @@ def expand(space: Any, beams: Sequence[BeamPath], checker: CollisionChecker | No
             starts.append(_position(space, beam.node))
             ends.append(_position(space, state))
     if checker is None or not children:
-        return children, 0
-    free = checker.segments_free(np.array(starts), np.array(ends))
+        free = [True] * len(children)
+    else:
+        free = checker.segments_free(np.array(starts), np.array(ends)).tolist()
     kept = [c for c, ok in zip(children, free) if ok]
-    return kept, len(children) - len(kept)
+    if visited:
+        fresh = {c[0] for c in kept if state_key(space, c[2]) not in visited}  # beams with a new pose
+        kept = [c for c in kept if c[0] not in fresh or state_key(space, c[2]) not in visited]
+    return kept, len(children) - sum(free)
 
 
 def beam_search(
@@ -121,8 +132,16 @@ def beam_search(
     checker: CollisionChecker | None,
     beam_width: int,
     horizon: int,
+    visited: frozenset = frozenset(),
+    discount: float = 1.0,
 ) -> SearchResult:
     """Keep the ``beam_width`` best partial trajectories by accumulated gain for ``horizon`` depths.
+
+    ``visited``: state keys of the poses the robot has been at (see :func:`expand`).
+    ``discount``: the gain of depth d counts ``discount ** (d - 1)`` times in a beam's total (the
+    per-step ``gains`` stay undiscounted). A plain sum is symmetric under reordering the same views,
+    so the first move, the only one executed, is nearly arbitrary among a plan's good views, and
+    replanning after each step keeps postponing the best one.
 
     Ties are broken by insertion order (parent rank, then move order), so the result is
     deterministic. If no child survives at some depth the search stops there; the best beam may
@@ -133,17 +152,18 @@ def beam_search(
     beams = [BeamPath(states=[root], actions=[], gains=[], novelty=base_novelty)]
     n_candidates = n_rejected = depth = 0
     for depth in range(1, horizon + 1):
-        children, rejected = expand(space, beams, checker)
+        children, rejected = expand(space, beams, checker, visited)
         n_candidates += len(children) + rejected
         n_rejected += rejected
         if not children:
             depth -= 1
             break
         cache.ensure([state for _, _, state in children])
+        weight = discount ** (depth - 1)
         scored = []
         for order, (rank, action, state) in enumerate(children):
             gain = cache[state].gain(beams[rank].novelty)
-            scored.append((beams[rank].total + gain, order, rank, action, state, gain))
+            scored.append((beams[rank].total + weight * gain, order, rank, action, state, gain))
         scored.sort(key=lambda c: (-c[0], c[1]))
         next_beams = []
         for total, _, rank, action, state, gain in scored[:beam_width]:

@@ -19,8 +19,7 @@ from magician.schemas import Beam, PlanParams, PlanResult, PlanStats, PlanStatus
 from .frontier import frontier_path, frontier_reach
 from .gaussians import build_gaussians
 from .pipeline import collision_checker, plan_beam_search
-from .search import state_key
-from .trajectory import plan_result, snap_to_space
+from .trajectory import plan_result, snap_to_space, visited_keys
 
 if TYPE_CHECKING:
     from .session_state import SessionState
@@ -83,7 +82,7 @@ def plan_frontier(state: "SessionState", params: PlanParams, return_beams: bool 
     gaussians = build_gaussians(state.proxies, state.occupancy.predict(state.proxies))
     checker = collision_checker(state, gaussians)
     t_map = time.perf_counter()
-    visited = {state_key(space, snap_to_space(space, pose)) for pose in state.camera_poses}
+    visited = visited_keys(space, state.camera_poses)
     status, states, actions, n_frontier = frontier_path(
         space, snap_to_space(space, state.current_pose), state.proxies, checker, state.spec.planning_camera,
         frontier_reach(space, state.spec.sensor_range), visited,

@@ -1,4 +1,5 @@
-"""Pieces every strategy's reply shares: the action-space state of a pose, and the PlanResult."""
+"""Pieces every strategy's reply shares: the action-space state of a pose, the poses visited, and
+the PlanResult."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ from typing import TYPE_CHECKING, Hashable
 import numpy as np
 
 from magician.schemas import ActionSpace, Beam, DroneGridSpace, PlanParams, PlanResult, PlanStats, PlanStatus
+
+from .search import state_key
 
 if TYPE_CHECKING:
     from .session_state import SessionState
@@ -17,6 +20,11 @@ def snap_to_space(space: ActionSpace, T_wc: np.ndarray) -> Hashable:
     if isinstance(space, DroneGridSpace):
         return space.nearest_index(T_wc)
     return space.state_of(T_wc)
+
+
+def visited_keys(space: ActionSpace, poses) -> set[Hashable]:
+    """:func:`~magician.service.search.state_key` of every camera-to-world pose in ``poses``."""
+    return {state_key(space, snap_to_space(space, pose)) for pose in poses}
 
 
 def plan_result(

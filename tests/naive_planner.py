@@ -24,6 +24,7 @@ from magician.service.gaussians import build_gaussians
 from magician.service.pipeline import PLANNING_RENDER, obstacle_points
 from magician.service.proxies import ProxyPoints
 from magician.service.render import render_batch
+from magician.service.search import state_key
 from magician.service.trajectory import snap_to_space
 
 
@@ -68,18 +69,24 @@ def naive_plan(state, frames, params: PlanParams):
     refused = CollisionChecker(np.zeros((0, 3)), radius, state.refused_segments)  # only the refused moves
     d_th = depth_threshold(spec.bounds)
     camera = spec.planning_camera
+    visited = {state_key(space, snap_to_space(space, pose)) for _, pose in frames}
     beams = [NaiveBeam([snap_to_space(space, state.current_pose)], [], [], gaussians.novelty.clone())]
     renders = 0
-    for _ in range(params.horizon):
+    for depth in range(params.horizon):
         children = []
         for beam in beams:
             here = space.pose(beam.states[-1])
+            moves = []
             for action, nxt in space.neighbours(beam.states[-1]):
                 pose = space.pose(nxt)
                 if not segment_free(obstacles, here[:3, 3], pose[:3, 3], radius):
                     continue
                 if not refused.segments_free(here[None, :3, 3], pose[None, :3, 3])[0]:
                     continue
+                moves.append((action, nxt, pose))
+            if any(state_key(space, nxt) not in visited for _, nxt, _ in moves):
+                moves = [m for m in moves if state_key(space, m[1]) not in visited]  # a new pose if there is one
+            for action, nxt, pose in moves:
                 out = render_batch(
                     gaussians.means, gaussians.opacities, gaussians.scale,
                     torch.as_tensor(pose[None], dtype=torch.float32), camera,
@@ -90,7 +97,7 @@ def naive_plan(state, frames, params: PlanParams):
                 novelty = beam.novelty.clone()
                 novelty[out.seen_gaussian] = 0.0
                 children.append(NaiveBeam(beam.states + [nxt], beam.actions + [action], beam.gains + [gain],
-                                          novelty, beam.total + gain))
+                                          novelty, beam.total + params.discount**depth * gain))
         if not children:
             break
         children.sort(key=lambda c: -c.total)  # stable: ties keep (beam, move) order

@@ -45,6 +45,30 @@ def test_beam_finds_the_two_step_plan_that_greedy_misses():
     assert beam.best.gains == pytest.approx([4.0, 10.0])
 
 
+def test_poses_the_robot_has_been_at_are_avoided_while_another_move_is_free():
+    gains = {2: 5.0, 4: 1.0}
+    visited = frozenset({state_key(LINE, (2, 0, 0, 0, 0))})
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), None, 2, 1, visited)
+    assert result.best.actions == ["x+"]  # x- pays more but the robot was there
+    wall = CollisionChecker(np.array([[4.5, 0.5, 0.5]]), radius=0.3)  # x+ blocked: the visited pose is all there is
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), wall, 2, 1, visited)
+    assert result.best.actions == ["x-"]
+    # Deeper in the search the rule holds per beam, for real visits only: x+ x- back to x=3 is allowed.
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, {4: 1.0, 3: 9.0}, []), None, 1, 2)
+    assert result.best.actions == ["x+", "x-"]
+
+
+def test_a_discount_takes_a_view_now_over_a_slightly_better_one_later():
+    # From x=3: x- sees 10 at once; x+ x+ x+ sees 10.5, but only on the third step.
+    gains = {2: 10.0, 6: 10.5}
+    plain = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), None, 10, 3)
+    assert plain.best.actions == ["x+", "x+", "x+"] and plain.best.total == pytest.approx(10.5)
+    discounted = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), None, 10, 3,
+                             discount=0.5)
+    assert discounted.best.actions[0] == "x-" and discounted.best.total == pytest.approx(10.0)
+    assert discounted.best.gains[0] == pytest.approx(10.0)  # per-step gains stay undiscounted
+
+
 def test_a_path_never_scores_the_same_gaussians_twice():
     # Going right then back left revisits x=4: its Gaussian is no longer novel on that path.
     gains = {4: 10.0}

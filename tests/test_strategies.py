@@ -71,7 +71,8 @@ def test_magician_plan_reports_its_stages_and_a_full_horizon(world):
     assert sum(plan.gains) > 0
     assert len(plan.beams) == 4
     assert [b.gain for b in plan.beams] == sorted((b.gain for b in plan.beams), reverse=True)
-    assert plan.beams[0].gain == pytest.approx(sum(plan.gains))
+    gamma = state.spec.params.discount
+    assert plan.beams[0].gain == pytest.approx(sum(g * gamma**i for i, g in enumerate(plan.gains)))
 
 
 def test_greedy_is_one_step_on_the_same_gain(world):
@@ -94,8 +95,9 @@ def test_same_seed_same_frames_same_plan(world):
     assert np.array_equal(plans[0].poses, plans[1].poses) and plans[0].gains == plans[1].gains
 
 
-def test_optimised_planner_equals_naive(world):
-    state = session(world, "magician", beam_width=3, horizon=3)
+@pytest.mark.parametrize("discount", [1.0, 0.7])
+def test_optimised_planner_equals_naive(world, discount):
+    state = session(world, "magician", beam_width=3, horizon=3, discount=discount)
     frames = observe(state, world, start_poses(world, 3))
     fast = state.plan(state.spec.params)
     actions, gains, total, renders = naive_plan(state, frames, state.spec.params)
