@@ -39,9 +39,14 @@ def main(argv=None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--out", default="runs/bench/closed_loop.jsonl")
+    parser.add_argument("--report-only", action="store_true", help="print the table and plot of finished runs, run nothing")
     args = parser.parse_args(argv)
-
     out = Path(args.out)
+    if args.report_only:
+        summarize(load(out), args.steps)
+        print(f"wrote {plot_curves(load(out), args.steps, out.with_suffix('.png'))}")
+        return 0
+
     out.parent.mkdir(parents=True, exist_ok=True)
     done = {(r["strategy"], r["variant"], r["start"], r["steps"]) for r in load(out)}
     scene = load_scene(args.scene)
@@ -72,6 +77,7 @@ def main(argv=None) -> int:
     finally:
         stop_daemon(daemon)
     summarize(load(out), args.steps)
+    print(f"wrote {plot_curves(load(out), args.steps, out.with_suffix('.png'))}")
     return 0
 
 
@@ -94,6 +100,33 @@ def summarize(rows: list[dict], steps: int) -> None:
         refused = sum(r["refused_moves"] for r in rs)
         print(f"| {variant} | {strategy} | {len(rs)} | {auc.mean():.3f} ± {auc.std():.3f} | "
               f"{fin.mean():.3f} ± {fin.std():.3f} | {plan:.0f} | {wall:.0f} | {refused} |")
+
+
+def plot_curves(rows: list[dict], steps: int, path: Path) -> Path:
+    """Mean coverage curve per (variant, strategy) over the starts, with a +-1 std band."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups: dict[tuple, list[np.ndarray]] = {}
+    for r in rows:
+        if r["steps"] == steps:
+            groups.setdefault((r["variant"], r["strategy"]), []).append(np.asarray(r["coverage"]))
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for (variant, strategy), curves in sorted(groups.items()):
+        c = np.stack(curves)
+        mean, std = c.mean(0), c.std(0)
+        label = strategy if variant == "default" else f"{strategy} ({variant})"
+        line, = ax.plot(mean, label=f"{label}, n={len(curves)}", linestyle="-" if variant == "default" else "--")
+        ax.fill_between(np.arange(len(mean)), mean - std, mean + std, color=line.get_color(), alpha=0.15)
+    ax.set(xlabel="step", ylabel="coverage", ylim=(0, 1.02), xlim=(0, steps), title="closed loop on the built-in scene")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 if __name__ == "__main__":

@@ -14,8 +14,10 @@ log = logging.getLogger("magician.simulator")
 
 def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
     """Arguments shared by ``magician-sim run`` and ``magician demo``."""
+    from .scenes import BUILTIN_SCENES
+
     parser.add_argument("--scene", default="castle",
-                        help="built-in scene name (castle), the path of any OBJ/GLB/PLY/STL mesh, or a MACARONS / "
+                        help=f"built-in scene name ({', '.join(sorted(BUILTIN_SCENES))}), the path of any OBJ/GLB/PLY/STL mesh, or a MACARONS / "
                         "Macarons++ scene folder holding a mesh and settings.json (default: %(default)s)")
     parser.add_argument("--up-axis", choices=("z", "y"), default="z",
                         help="up axis of a mesh file; many OBJ and all glTF files are Y-up (default: %(default)s)")
