@@ -23,6 +23,7 @@ from magician.client import PlannerClient
 from magician.schemas import ActionSpace, DroneGridSpace, PlannerOptions, PlanParams, PlanStatus, SessionSpec, depth_to_points
 
 from .metrics import CoverageTracker, auc, final_coverage
+from .novel_views import NovelViews
 from .pose_noise import PoseNoise
 from .scenes import Scene
 from .sensor import DepthSensor, RayCaster
@@ -103,8 +104,12 @@ def run_episode(
     gt_points: np.ndarray,
     config: EpisodeConfig,
     progress: bool = True,
+    novel_views: Optional[NovelViews] = None,
 ) -> EpisodeResult:
-    """Explore ``scene`` for ``config.steps`` moves from start pose ``config.start``."""
+    """Explore ``scene`` for ``config.steps`` moves from start pose ``config.start``.
+
+    With ``novel_views`` (selected on the same ``gt_points``), ``extra["novel_view_coverage"]`` is the
+    covered fraction of what those views see, at the end of the episode (supplementary B.1)."""
     from tqdm import tqdm
 
     t_begin = time.perf_counter()
@@ -168,6 +173,9 @@ def run_episode(
             bar.set_postfix(coverage=f"{coverage[-1]:.3f}")
         bar.close()
 
+    extra = {"pose_noise_m": config.pose_noise_m, "pose_noise_deg": config.pose_noise_deg} if noise.enabled else {}
+    if novel_views is not None:
+        extra["novel_view_coverage"] = novel_views.coverage_of(tracker.covered)
     return EpisodeResult(
         scene=scene.name,
         scene_hash=scene.hash,
@@ -186,7 +194,7 @@ def run_episode(
         observe_times_s=observe_times,
         wall_time_s=time.perf_counter() - t_begin,
         n_gt_points=int(len(gt_points)),
-        extra={"pose_noise_m": config.pose_noise_m, "pose_noise_deg": config.pose_noise_deg} if noise.enabled else {},
+        extra=extra,
     )
 
 

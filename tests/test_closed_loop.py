@@ -13,7 +13,10 @@ import trimesh
 
 from magician.simulator.episode import EpisodeConfig, run_episode
 from magician.simulator.ground_truth import visible_surface
+from magician.simulator.novel_views import select_novel_views
+from magician.simulator.robot import Robot
 from magician.simulator.scenes import load_scene
+from magician.simulator.sensor import DepthSensor, RayCaster
 
 
 @pytest.fixture(scope="module")
@@ -29,6 +32,18 @@ def castle(cache_dir):
 
 def _env(cache_dir) -> dict:
     return {**os.environ, "MAGICIAN_CACHE_DIR": str(cache_dir)}
+
+
+def test_an_episode_reports_its_coverage_of_the_novel_views(client, castle):
+    scene, gt = castle
+    caster = RayCaster(scene.mesh)
+    sensor = DepthSensor(scene.mesh, max_range=scene.spec.sensor_range, caster=caster)
+    robot = Robot(scene.mesh, clearance=scene.spec.robot_clearance, caster=caster)
+    views = select_novel_views(sensor, robot, gt, scene.spec.bounds.min, scene.spec.bounds.max,
+                               scene.spec.coverage_epsilon, seed=0, n_views=3, candidates=10,
+                               intrinsics=sensor.intrinsics.scaled(0.125))
+    result = run_episode(client, scene, gt, EpisodeConfig(steps=4, strategy="random"), progress=False, novel_views=views)
+    assert 0.0 < result.extra["novel_view_coverage"] <= 1.0
 
 
 def test_episode_coverage_grows_and_every_step_is_recorded(client, castle):
