@@ -15,6 +15,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Optional
 
 from .cli import add_episode_arguments, episode_config, episode_rows, prepare_scene, write_outputs
 
@@ -25,10 +26,12 @@ def free_loopback_port() -> int:
         return s.getsockname()[1]
 
 
-def start_daemon(endpoint: str, planner: str, device: str, log_path: Path) -> subprocess.Popen:
-    log = open(log_path, "w")
+def start_daemon(endpoint: str, planner: str, device: str, log_path: Path, env: Optional[dict] = None) -> subprocess.Popen:
+    """``magician-service`` as a child process logging to ``log_path``; ``env`` replaces the
+    inherited environment (e.g. to pin the daemon's torch threads)."""
     cmd = [sys.executable, "-m", "magician.service", "--listen", endpoint, "--planner", planner, "--device", device]
-    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+    with open(log_path, "w") as log:  # the child keeps its own copy of the descriptor
+        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
 
 
 def stop_daemon(process: subprocess.Popen, timeout: float = 10.0) -> int:

@@ -133,7 +133,8 @@ def test_builtin_scene_is_the_parts_mesh(name):
 def test_load_scene_builds_it_with_five_starts(name):
     loaded = load_scene(name)
     assert loaded.hash == mesh_hash(scene(name).mesh)
-    assert len(loaded.spec.start_indices) == 5
+    assert loaded.spec.n_starts == 5
+    assert loaded.spec.robot == ("planar" if name in INDOOR else "drone")
 
 
 def test_castle_parts_keep_the_benchmark_castle_hash():

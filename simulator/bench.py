@@ -1,0 +1,783 @@
+"""``magician-bench``: the paper's evaluation protocol as one resumable command (DESIGN §8,
+supplementary B.1-B.3, Tables 6-9, Fig. 9-11).
+
+Scenes x strategies x start poses, plus one-at-a-time parameter sweeps (look-ahead N_d for
+Table 8, proxy density for Table 9, ...), each run a closed-loop episode over real Zenoh against
+a planner daemon: the one given by ``--connect``, or one this command starts on a free loopback
+port and stops at the end, also on Ctrl-C.
+
+Every finished run is one JSON line in ``DIR/results.jsonl``, keyed by what determines its result
+(scene and mesh hash, strategy, start, steps, seed, planner settings), so a re-run skips what is
+already there and an interrupted suite resumes where it stopped. A failed run (planner error,
+timeout) is written with its error, does not stop the suite, and is retried next time. After every
+run the report (:mod:`magician.simulator.report`) is rewritten under ``DIR``: tables, coverage
+curves, the std chart, trajectory figures and ``index.md``.
+
+Novel views (supplementary B.1) are selected once per scene from the seed, cached in
+``DIR/novel_views/`` and given to every episode of that scene, so that every strategy is scored on
+the same views.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+
+from magician.schemas import PlannerOptions, PlanParams
+from magician.schemas.messages import PLANNING_SCALE
+
+from . import report
+
+OUTDOOR_SCENES = ("castle", "fortress", "cathedral", "bridge", "lattice_tower", "amphitheatre", "statue")
+INDOOR_SCENES = ("indoor_simple", "indoor_normal", "indoor_hard", "indoor_insane")
+STRATEGIES = ("magician", "greedy", "frontier", "random")
+RESULTS_FILE = "results.jsonl"
+
+
+class BenchError(RuntimeError):
+    """The bench cannot go on (its daemon does not start, a scene does not load); nothing is lost:
+    the runs written so far stay in ``results.jsonl``."""
+
+
+class BenchConfigError(ValueError):
+    """Bad arguments: unknown scene, strategy or sweep parameter, a value out of range."""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, turned into the same clean stop as Ctrl-C: a plain SIGTERM would end the bench
+    without stopping the daemon it started."""
+
+
+# ---------------------------------------------------------------- configuration
+
+_PLAN = PlanParams()
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """The planner knobs a run fixes, always resolved to numbers (the planner's defaults where not
+    given), so that a run keyed with a default and one keyed with the same value spelt out are the
+    same run."""
+
+    horizon: int = _PLAN.horizon
+    beam_width: int = _PLAN.beam_width
+    execute_steps: int = _PLAN.execute_steps
+    planning_scale: float = PLANNING_SCALE
+    proxy_density: float = PlannerOptions().proxy_density
+
+    def __post_init__(self) -> None:
+        # Validated once, here, with the wire contract's own limits.
+        from pydantic import ValidationError
+
+        try:
+            PlanParams(horizon=self.horizon, beam_width=self.beam_width, execute_steps=self.execute_steps)
+            PlannerOptions(proxy_density=self.proxy_density)
+        except ValidationError as exc:
+            raise BenchConfigError(f"invalid planner settings {self.as_dict()}: {exc.errors()[0]['msg']}") from None
+        if not 0.0 < self.planning_scale <= 1.0:
+            raise BenchConfigError(f"planning_scale must be in (0, 1], got {self.planning_scale}")
+
+    def replace(self, **changes) -> "PlannerSettings":
+        return dataclasses.replace(self, **changes)
+
+    def as_dict(self) -> dict:
+        return {
+            "horizon": int(self.horizon), "beam_width": int(self.beam_width), "execute_steps": int(self.execute_steps),
+            "planning_scale": float(self.planning_scale), "proxy_density": float(self.proxy_density),
+        }
+
+
+@dataclass(frozen=True)
+class SweepParameter:
+    """A planner setting ``--sweep NAME=V1,V2`` may vary, and the strategies it means something
+    for (greedy is N_b = N_d = 1 by definition; frontier and random have no gain to tune)."""
+
+    name: str
+    type: type
+    strategies: tuple[str, ...]
+    help: str
+
+
+SWEEPS = {
+    p.name: p
+    for p in (
+        SweepParameter("horizon", int, ("magician",), "look-ahead N_d (supplementary Table 8: 10,15,20,25,30,50)"),
+        SweepParameter("proxy_density", float, ("magician", "greedy"),
+                       "proxy points relative to the planner's default (Table 9: 0.5,1,2,4)"),
+        SweepParameter("beam_width", int, ("magician",), "beam width N_b (paper Fig. 7: 1..10)"),
+        SweepParameter("planning_scale", float, ("magician", "greedy"),
+                       "planning render resolution relative to the sensor's (default 0.125)"),
+        SweepParameter("execute_steps", int, ("magician",), "moves executed per plan N_f (paper Fig. 8)"),
+    )
+}
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A named set of runs: scenes x strategies x the first ``starts`` start poses, ``steps`` moves
+    each, at ``planner`` settings; novel views are ``novel_views`` rounds of ``novel_candidates``
+    random poses (supplementary B.1 uses 15 x 100)."""
+
+    name: str
+    description: str
+    scenes: tuple[str, ...]
+    strategies: tuple[str, ...] = STRATEGIES
+    starts: int = 5
+    steps: int = 100
+    planner: PlannerSettings = field(default_factory=PlannerSettings)
+    novel_views: int = 15
+    novel_candidates: int = 100
+
+
+SUITES = {
+    "default": Suite(
+        name="default",
+        description="the paper's protocol: 6 outdoor scenes (castle, cathedral, bridge, lattice_tower, "
+        "amphitheatre, statue) and 3 indoor floors (simple, normal, hard; planar robot), 5 starts, 100 steps, "
+        "all four strategies at the planner's defaults (N_b = N_d = 10, N_f = 1), 15 x 100 novel views",
+        scenes=("castle", "cathedral", "bridge", "lattice_tower", "amphitheatre", "statue",
+                "indoor_simple", "indoor_normal", "indoor_hard"),
+    ),
+    "quick": Suite(
+        name="quick",
+        description="a smoke test of the whole pipeline (CI runs it): statue and indoor_simple, 1 start, 8 steps, "
+        "all four strategies at the planner's defaults; only the novel views are lightened (5 rounds of 20 "
+        "candidates instead of 15 x 100: on the indoor floor the full selection alone takes a minute)",
+        scenes=("statue", "indoor_simple"),
+        starts=1,
+        steps=8,
+        novel_views=5,
+        novel_candidates=20,
+    ),
+}
+
+
+@dataclass(frozen=True)
+class Run:
+    """One episode of the bench. ``sweep`` labels a run a sweep asked for (``(name, value)``); it
+    does not enter the key: a sweep value equal to the base setting *is* the base run."""
+
+    scene: str
+    strategy: str
+    start: int
+    steps: int
+    seed: int
+    settings: PlannerSettings
+    sweep: tuple[tuple[str, float], ...] = ()
+
+    def key(self, scene) -> str:
+        """The key of this run on ``scene`` (its loaded :class:`~magician.simulator.scenes.Scene`)."""
+        return run_key(scene.name, scene.hash, self.strategy, self.start, self.steps, self.seed, self.settings.as_dict())
+
+    def label(self) -> str:
+        swept = "".join(f" {name}={value:g}" for name, value in self.sweep)
+        return f"{self.scene}/{self.strategy}/start{self.start}{swept}"
+
+
+def run_key(scene: str, scene_hash: str, strategy: str, start: int, steps: int, seed: int, settings: dict) -> str:
+    """The identity of a run's result, as a canonical JSON string (stored in each row)."""
+    return json.dumps([scene, scene_hash, strategy, int(start), int(steps), int(seed),
+                       {k: settings[k] for k in sorted(settings)}], separators=(",", ":"))
+
+
+def parse_sweep(text: str) -> tuple[str, list]:
+    """``NAME=V1,V2,...`` -> (name, typed values), e.g. ``horizon=10,15,20``."""
+    name, sep, values = text.partition("=")
+    name = name.strip().replace("-", "_")
+    if not sep or not values.strip():
+        raise BenchConfigError(f"--sweep wants NAME=V1,V2,... (e.g. horizon=10,15,20), got {text!r}")
+    if name not in SWEEPS:
+        raise BenchConfigError(f"cannot sweep {name!r}: choose one of {', '.join(SWEEPS)}")
+    kind = SWEEPS[name].type
+    try:
+        parsed = [kind(v) for v in values.split(",") if v.strip()]
+    except ValueError:
+        raise BenchConfigError(f"--sweep {name}: values must be {kind.__name__}s, got {values!r}") from None
+    return name, list(dict.fromkeys(parsed))
+
+
+def plan_runs(suite: Suite, seed: int, sweeps: dict[str, list]) -> list[Run]:
+    """Every run of the suite: the base grid first, start-major (each pass over the starts fills
+    every scene's row of the table, and the first pass gives a wall-time estimate across scenes),
+    then each sweep's extra runs, deduplicated by settings."""
+    grid = [(start, scene, strategy) for start in range(suite.starts) for scene in suite.scenes for strategy in suite.strategies]
+    runs = [Run(scene, strategy, start, suite.steps, seed, suite.planner) for start, scene, strategy in grid]
+    seen = {(r.scene, r.strategy, r.start, r.settings) for r in runs}
+    for name, values in sweeps.items():
+        for value in values:
+            settings = suite.planner.replace(**{name: value})
+            for start, scene, strategy in grid:
+                if strategy not in SWEEPS[name].strategies or (scene, strategy, start, settings) in seen:
+                    continue
+                seen.add((scene, strategy, start, settings))
+                runs.append(Run(scene, strategy, start, suite.steps, seed, settings, sweep=((name, value),)))
+    return runs
+
+
+# ---------------------------------------------------------------- scenes, ground truth, novel views
+
+
+def scene_kind(scene) -> str:
+    """``indoor`` for the indoor floors and any planar-robot spec, else ``outdoor``."""
+    kind = scene.mesh.metadata.get("kind")
+    if kind in report.KINDS:
+        return kind
+    return "indoor" if scene.spec.robot == "planar" else "outdoor"
+
+
+class BenchScenes:
+    """The scenes of a bench with their ground truth and novel views, each made once and only when
+    a pending run needs it (a resumed suite whose runs are all done loads no ground truth)."""
+
+    def __init__(self, seed: int, out_dir: Path, cache_dir: Optional[str], n_views: int, candidates: int,
+                 novel_views: bool, progress: bool):
+        self.seed, self.out_dir, self.cache_dir = seed, out_dir, cache_dir
+        self.n_views, self.candidates, self.use_novel_views, self.progress = n_views, candidates, novel_views, progress
+        self._scenes: dict = {}
+        self._gt: dict = {}
+        self._views: dict = {}
+        self.prepare_s: dict[str, float] = {}
+
+    def scene(self, name: str):
+        if name not in self._scenes:
+            from .scenes import load_scene
+
+            try:
+                self._scenes[name] = load_scene(name, seed=self.seed)
+            except ValueError as exc:
+                raise BenchConfigError(str(exc)) from None
+        return self._scenes[name]
+
+    def ground_truth(self, name: str) -> np.ndarray:
+        if name not in self._gt:
+            from .ground_truth import visible_surface
+
+            t0 = time.perf_counter()
+            self._gt[name] = visible_surface(self.scene(name), cache_dir=self.cache_dir, progress=self.progress)
+            self.prepare_s[name] = self.prepare_s.get(name, 0.0) + time.perf_counter() - t0
+        return self._gt[name]
+
+    def novel_views(self, name: str):
+        if not self.use_novel_views:
+            return None
+        if name not in self._views:
+            t0 = time.perf_counter()
+            self._views[name] = cached_novel_views(self.scene(name), self.ground_truth(name), self.out_dir / "novel_views",
+                                                   self.seed, self.n_views, self.candidates)
+            self.prepare_s[name] = self.prepare_s.get(name, 0.0) + time.perf_counter() - t0
+        return self._views[name]
+
+
+def _points_digest(points: np.ndarray) -> str:
+    import hashlib
+
+    return hashlib.sha256(np.ascontiguousarray(points, dtype="<f4").tobytes()).hexdigest()[:16]
+
+
+def cached_novel_views(scene, gt: np.ndarray, folder: Path, seed: int, n_views: int, candidates: int):
+    """The scene's novel views (:func:`~magician.simulator.novel_views.select_novel_views`), from
+    ``folder`` when already selected for this mesh, seed, count and ground truth, else selected
+    and saved there (``.npz``: poses, packed visibility masks, a digest of the ground truth)."""
+    from .novel_views import NovelViews, select_novel_views
+    from .sensor import DepthSensor, RayCaster
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{scene.name}-{scene.hash}-seed{seed}-{n_views}x{candidates}.npz"
+    digest = _points_digest(gt)
+    if path.exists():
+        with np.load(path) as data:
+            if str(data["gt_digest"]) == digest:
+                seen = np.unpackbits(data["seen"], axis=1, count=len(gt)).astype(bool)
+                return NovelViews(poses=data["poses"], seen=seen)
+    spec = scene.spec
+    caster = RayCaster(scene.mesh)
+    sensor = DepthSensor(scene.mesh, max_range=spec.sensor_range, caster=caster)
+    robot = spec.make_robot(scene.mesh, caster=caster)
+    views = select_novel_views(sensor, robot, gt, spec.bounds.min, spec.bounds.max, spec.coverage_epsilon,
+                               seed=seed, n_views=n_views, candidates=candidates)
+    np.savez_compressed(path, poses=views.poses, seen=np.packbits(views.seen, axis=1), gt_digest=np.array(digest))
+    return views
+
+
+# ---------------------------------------------------------------- daemon
+
+
+class PlannerConnection:
+    """The daemon the runs talk to: ``connect`` (an endpoint someone else runs), or, without it, a
+    ``magician-service`` child on a free loopback port, started on first use and restarted if it
+    died during a run (that run is recorded as failed; the next one gets a fresh daemon)."""
+
+    def __init__(self, connect: Optional[str], planner: Optional[str], device: str, log_dir: Path,
+                 threads: Optional[int] = None, ready_timeout: float = 60.0):
+        self.connect, self.device, self.log_dir, self.ready_timeout = connect, device, log_dir, ready_timeout
+        self.threads = threads
+        self.planner = planner or ("default" if connect else f"bench-{os.getpid()}")
+        self.process: Optional[subprocess.Popen] = None
+        self._client = None
+        self.starts = 0
+        self.health = None
+
+    @property
+    def owns_daemon(self) -> bool:
+        return self.connect is None
+
+    def client(self):
+        """A ready client; starts (or restarts) our own daemon first when needed."""
+        from magician.client import PlannerClient, PlannerUnavailable
+
+        if self.owns_daemon and self.process is not None and self.process.poll() is not None:
+            self._drop_client()  # the daemon died: its endpoint is gone
+        if self._client is not None:
+            return self._client
+        from .demo import free_loopback_port, start_daemon
+
+        endpoint, log = self.connect, None
+        if self.owns_daemon:
+            endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            log = self.log_dir / ("service.log" if self.starts == 0 else f"service.{self.starts}.log")
+            env = None
+            if self.threads is not None:
+                # torch's intra-op threads meet at a barrier after every parallel region: on cores
+                # shared with other work a descheduled thread stalls them all (plans 30x slower
+                # measured on a busy 2-core machine with 2 threads against 1).
+                env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
+            self.process = start_daemon(endpoint, self.planner, self.device, log, env=env)
+            self.starts += 1
+        client = PlannerClient(connect=endpoint, planner=self.planner)
+        deadline = time.monotonic() + self.ready_timeout
+        try:
+            while True:  # in steps, so that a daemon of ours that exits at once is reported at once
+                try:
+                    client.wait_until_ready(timeout=1.0)
+                    break
+                except PlannerUnavailable:
+                    if time.monotonic() > deadline or (self.owns_daemon and self.process.poll() is not None):
+                        raise
+            self.health = client.health(timeout=10.0)
+        except PlannerUnavailable:
+            client.close()
+            if not self.owns_daemon:
+                raise BenchError(f"no planner {self.planner!r} at {endpoint} within {self.ready_timeout:g} s: "
+                                 f"is magician-service --planner {self.planner} running there?") from None
+            from .demo import stop_daemon
+
+            died = self.process.poll() is not None
+            code = stop_daemon(self.process)
+            self.process = None
+            tail = "\n".join(log.read_text(errors="replace").splitlines()[-15:]) if log.exists() else ""
+            what = f"exited with code {code}" if died else f"was not ready within {self.ready_timeout:g} s (stopped)"
+            raise BenchError(f"no planner daemon: the magician-service that magician-bench started {what}; "
+                             f"the end of its log {log}:\n{tail}") from None
+        self._client = client
+        return client
+
+    def _drop_client(self) -> None:
+        if self._client is not None:
+            self._client.close()
+            self._client = None
+
+    def close(self) -> None:
+        from .demo import stop_daemon
+
+        self._drop_client()
+        if self.process is not None:
+            stop_daemon(self.process)
+            self.process = None
+
+    def __enter__(self) -> "PlannerConnection":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+# ---------------------------------------------------------------- results
+
+
+class ResultStore:
+    """``results.jsonl``: append-only, one JSON object per run, flushed as soon as it is written."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self.rows = report.load_results(path)
+
+    @property
+    def done(self) -> set[str]:
+        """Keys of runs that finished (failed runs are retried)."""
+        return {r["key"] for r in self.rows if not r.get("error")}
+
+    def append(self, row: dict) -> None:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # A line cut short by a kill would swallow the next one: start on a fresh line.
+        fresh = False
+        if self.path.exists() and self.path.stat().st_size > 0:
+            with self.path.open("rb") as f:
+                f.seek(-1, os.SEEK_END)
+                fresh = f.read(1) != b"\n"
+        with self.path.open("a") as f:
+            f.write(("\n" if fresh else "") + json.dumps(row) + "\n")
+            f.flush()
+        self.rows.append(row)
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def base_row(run: Run, scene, suite: Suite) -> dict:
+    return {
+        "key": run.key(scene), "suite": suite.name, "scene": scene.name, "scene_source": run.scene, "scene_hash": scene.hash,
+        "kind": scene_kind(scene), "robot": scene.spec.robot, "strategy": run.strategy, "start": run.start,
+        "steps": run.steps, "seed": run.seed, "settings": run.settings.as_dict(),
+        "base_settings": suite.planner.as_dict(), "sweep": {name: value for name, value in run.sweep},
+    }
+
+
+def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: PlannerConnection, plan_timeout: float) -> dict:
+    """Run one episode and return its row; a planner error becomes a row with ``error`` set."""
+    from magician.client import PlannerError
+
+    from .episode import EpisodeConfig, run_episode
+
+    scene = scenes.scene(run.scene)
+    row = base_row(run, scene, suite)
+    gt = scenes.ground_truth(run.scene)
+    views = scenes.novel_views(run.scene)
+    s = run.settings
+    config = EpisodeConfig(steps=run.steps, start=run.start, strategy=run.strategy, seed=run.seed, horizon=s.horizon,
+                           beam_width=s.beam_width, execute_steps=s.execute_steps, planning_scale=s.planning_scale,
+                           proxy_density=s.proxy_density, plan_timeout=plan_timeout)
+    t0 = time.perf_counter()
+    try:
+        client = connection.client()
+        result = run_episode(client, scene, gt, config, progress=False, novel_views=views)
+    except PlannerError as exc:
+        return {**row, "error": f"{type(exc).__name__}: {exc}", "end_to_end_s": time.perf_counter() - t0, "finished_at": _now()}
+    health = connection.health
+    return {
+        **dataclasses.asdict(result), **row, "error": None,
+        "novel_view_coverage": result.extra.get("novel_view_coverage"),
+        "end_to_end_s": time.perf_counter() - t0, "finished_at": _now(),
+        "planner_version": getattr(health, "version", None), "planner_device": getattr(health, "device", None),
+        "daemon_threads": connection.threads if connection.owns_daemon else None,
+    }
+
+
+# ---------------------------------------------------------------- wall-time estimate
+
+
+class WallTimeEstimate:
+    """Seconds the pending runs will take, from the seconds per step measured so far: per (scene,
+    strategy, planner settings) where that was measured, else per (strategy, settings), else per
+    strategy. Plan cost differs between scenes, so the estimate is rough until every scene has
+    run once (the start-major order gets there after one pass over the scenes)."""
+
+    def __init__(self, rows: Iterable[dict] = ()):
+        self._rates: dict[tuple, list[float]] = {}
+        for row in rows:
+            self.add(row)
+
+    def add(self, row: dict) -> None:
+        if row.get("error") or not row.get("steps"):
+            return
+        rate = row.get("end_to_end_s", row.get("wall_time_s", 0.0)) / row["steps"]
+        settings = json.dumps(row["settings"], sort_keys=True)
+        for key in ((row["scene"], row["strategy"], settings), (row["strategy"], settings), (row["strategy"],)):
+            self._rates.setdefault(key, []).append(rate)
+
+    def seconds_per_step(self, scene: str, strategy: str, settings: PlannerSettings) -> Optional[float]:
+        text = json.dumps(settings.as_dict(), sort_keys=True)
+        for key in ((scene, strategy, text), (strategy, text), (strategy,)):
+            if key in self._rates:
+                return float(np.mean(self._rates[key]))
+        return None
+
+    def measured_scenes(self) -> set[str]:
+        return {key[0] for key in self._rates if len(key) == 3}
+
+    def remaining_s(self, runs: Sequence[Run], scene_names: dict[str, str]) -> Optional[float]:
+        """``None`` until every strategy among ``runs`` has a measurement. ``scene_names`` maps a
+        run's scene argument to the scene's name (they differ for mesh files)."""
+        total = 0.0
+        for run in runs:
+            rate = self.seconds_per_step(scene_names[run.scene], run.strategy, run.settings)
+            if rate is None:
+                return None
+            total += rate * run.steps
+        return total
+
+    def rates_text(self) -> str:
+        per_strategy = sorted(((k[0], v) for k, v in self._rates.items() if len(k) == 1),
+                              key=lambda kv: report.STRATEGY_ORDER.index(kv[0]) if kv[0] in report.STRATEGY_ORDER else 99)
+        return ", ".join(f"{s} {np.mean(r):.2f} s/step" for s, r in per_strategy)
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if seconds >= 5400 else f"{seconds / 60:.0f} min" if seconds >= 90 else f"{seconds:.0f} s"
+
+
+# ---------------------------------------------------------------- the bench
+
+
+@dataclass
+class BenchOutcome:
+    planned: int
+    skipped: int
+    finished: int
+    failed: int
+    wall_s: float
+    interrupted: Optional[str] = None  # "SIGINT" or "SIGTERM"
+
+
+def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: PlannerConnection, scenes: BenchScenes,
+              plan_timeout: float = 300.0, progress: bool = True, log=print) -> BenchOutcome:
+    """Run every ``run`` not yet in ``out_dir/results.jsonl`` and rewrite the report after each.
+
+    Ctrl-C stops after writing what finished (the caller's ``connection`` stops the daemon)."""
+    from tqdm import tqdm
+
+    t_begin = time.perf_counter()
+    store = ResultStore(out_dir / RESULTS_FILE)
+    done = store.done
+    pending = [r for r in runs if r.key(scenes.scene(r.scene)) not in done]
+    skipped = len(runs) - len(pending)
+    log(f"[bench] suite {suite.name}: {len(runs)} runs, {skipped} already in {store.path}, {len(pending)} to go")
+    estimate = WallTimeEstimate(store.rows)
+    names = {r.scene: scenes.scene(r.scene).name for r in runs}
+    planned = {r.key(scenes.scene(r.scene)) for r in runs}
+    earlier_s = sum(r.get("end_to_end_s", 0.0) for r in report.successful(store.rows) if r["key"] in planned)
+    announced: set[str] = set()
+    report_s: list[float] = []
+
+    def announce(left: list[Run]) -> None:
+        """Print the estimate once it exists, and again once every scene has run (more exact)."""
+        seconds = estimate.remaining_s(left, names)
+        every_scene = set(names.values()) <= estimate.measured_scenes()
+        stage = "every scene" if every_scene else "first"
+        if seconds is None or not left or stage in announced:
+            return
+        announced.update({"first", stage})
+        unprepared = {r.scene for r in left} - set(scenes.prepare_s)
+        prep = float(np.mean(list(scenes.prepare_s.values()))) * len(unprepared) if scenes.prepare_s else 0.0
+        prep += float(np.mean(report_s)) * len(left) if report_s else 0.0  # the report is rewritten after each run
+        spent = earlier_s + time.perf_counter() - t_begin
+        caveat = ("from every scene's own runs" if every_scene else
+                  "rough: plan cost differs between scenes, refined once every scene has run")
+        log(f"[bench] estimate: {len(left)} run(s) to go, about {_duration(seconds + prep)} more; the whole suite "
+            f"about {_duration(spent + seconds + prep)} ({estimate.rates_text()}"
+            f"{f'; plus {_duration(prep)} of ground truth, novel views and reports' if prep >= 1 else ''}; {caveat})")
+
+    def scene_of(row: dict):
+        scene = scenes.scene(row["scene_source"]) if row["seed"] == scenes.seed else None
+        return scene if scene is not None and scene.hash == row["scene_hash"] else None
+
+    finished = failed = 0
+    bar = tqdm(total=len(runs), initial=skipped, disable=not progress, unit="run", dynamic_ncols=True)
+    try:
+        for i, run in enumerate(pending):
+            bar.set_description(run.label())
+            row = execute_run(run, suite, scenes, connection, plan_timeout)
+            store.append(row)
+            estimate.add(row)
+            if row.get("error"):
+                failed += 1
+                log(f"[bench] {run.label()} failed: {row['error']}")
+            else:
+                finished += 1
+            t_report = time.perf_counter()
+            report.write_report(out_dir, store.rows, scene_of=scene_of, only_scenes=[names[run.scene]],
+                                notes=suite_notes(store.rows))
+            report_s.append(time.perf_counter() - t_report)
+            left = list(pending[i + 1:])
+            seconds = estimate.remaining_s(left, names)
+            if seconds is not None:
+                bar.set_postfix_str(f"left ≈ {_duration(seconds)}")
+            announce(left)
+            bar.update(1)
+    except KeyboardInterrupt as exc:
+        bar.close()
+        how = "SIGTERM" if isinstance(exc, Terminated) else "SIGINT"
+        log(f"[bench] interrupted ({how}): {finished} runs finished now, written to {store.path}; "
+            "the same command resumes from there")
+        return BenchOutcome(len(runs), skipped, finished, failed, time.perf_counter() - t_begin, interrupted=how)
+    bar.close()
+    return BenchOutcome(len(runs), skipped, finished, failed, time.perf_counter() - t_begin)
+
+
+def rebuild_report(out_dir: Path) -> Path:
+    """``--report-only``: every table and figure from ``results.jsonl`` (scenes regenerated from
+    their names and seeds for the trajectory figures; a scene whose mesh hash no longer matches
+    the rows is not drawn)."""
+    from .scenes import load_scene
+
+    rows = report.load_results(out_dir / RESULTS_FILE)
+    if not rows:
+        raise BenchConfigError(f"no results in {out_dir / RESULTS_FILE}: nothing to report")
+    cache: dict = {}
+
+    def scene_of(row: dict):
+        name = (row.get("scene_source", row["scene"]), row["seed"])
+        if name not in cache:
+            try:
+                scene = load_scene(name[0], seed=row["seed"])
+            except ValueError:
+                scene = None
+            cache[name] = scene if scene is not None and scene.hash == row["scene_hash"] else None
+        return cache[name]
+
+    return report.write_report(out_dir, rows, scene_of=scene_of, notes=suite_notes(rows))
+
+
+def suite_notes(rows: Iterable[dict]) -> list[str]:
+    """Index-page lines describing the suites the rows came from."""
+    names = sorted({r.get("suite") for r in rows if r.get("suite")})
+    return [f"- Suite **{name}**: {SUITES[name].description}." for name in names if name in SUITES]
+
+
+# ---------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    epilog = "suites:\n" + "\n".join(f"  {s.name}: {s.description}" for s in SUITES.values())
+    epilog += "\n\nsweep parameters (applied to the strategies in brackets only):\n" + "\n".join(
+        f"  {p.name} [{', '.join(p.strategies)}]: {p.help}" for p in SWEEPS.values())
+    parser = argparse.ArgumentParser(
+        prog="magician-bench", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog,
+        description="Benchmark the planner strategies with the paper's protocol: scenes x strategies x start poses "
+        "(x parameter sweeps), closed-loop over Zenoh. Resumable: finished runs in DIR/results.jsonl are skipped. "
+        "Writes tables (supplementary Tables 6-9 layout), coverage curves, the Fig. 9 std chart, trajectory figures "
+        "and DIR/index.md.")
+    parser.add_argument("--suite", choices=sorted(SUITES), default="default", help="run set (default: %(default)s)")
+    parser.add_argument("--scenes", nargs="+", default=None, metavar="SCENE",
+                        help="scenes instead of the suite's: built-in names (outdoor: "
+                        f"{', '.join(OUTDOOR_SCENES)}; indoor: {', '.join(INDOOR_SCENES)}) or mesh files")
+    parser.add_argument("--strategies", nargs="+", default=None, choices=STRATEGIES, help="strategies instead of the suite's")
+    parser.add_argument("--starts", type=int, default=None, help="use start poses 0..N-1 (default: the suite's)")
+    parser.add_argument("--steps", type=int, default=None, help="moves per episode (default: the suite's)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the scenes, sessions and novel views (default: %(default)s)")
+    parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
+                        help="also run NAME at each value, others at the suite's settings (repeatable; see below)")
+    target = parser.add_mutually_exclusive_group()
+    target.add_argument("--connect", default=None, metavar="ENDPOINT",
+                        help="use a running daemon at this Zenoh endpoint instead of starting one")
+    target.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"),
+                        help="device of the daemon magician-bench starts (default: %(default)s)")
+    parser.add_argument("--planner", default=None, help="planner name of the daemon (default: 'default' with --connect)")
+    parser.add_argument("--daemon-threads", type=int, default=None, metavar="N",
+                        help="torch threads of the daemon magician-bench starts (OMP_NUM_THREADS; default: inherited). "
+                        "Use 1 on cores shared with other jobs: there 2 threads made plans 30x slower than 1 "
+                        "(on idle cores 2 are about 1.2x faster)")
+    parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default: runs/bench/<suite>)")
+    parser.add_argument("--no-novel-views", action="store_true", help="skip the novel-view evaluation")
+    parser.add_argument("--report-only", action="store_true", help="rebuild the report from DIR/results.jsonl, run nothing")
+    parser.add_argument("--plan-timeout", type=float, default=300.0, help="seconds one plan may take (default: %(default)s)")
+    parser.add_argument("--cache-dir", default=None, help="ground-truth cache folder (default: ~/.cache/magician)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return parser
+
+
+def suite_from_args(args) -> Suite:
+    """The suite with the command line's overrides, validated."""
+    suite = SUITES[args.suite]
+    changes = {}
+    if args.scenes:
+        changes["scenes"] = tuple(dict.fromkeys(args.scenes))
+    if args.strategies:
+        changes["strategies"] = tuple(dict.fromkeys(args.strategies))
+    if args.starts is not None:
+        if not 1 <= args.starts <= 5:
+            raise BenchConfigError(f"--starts must be 1..5 (the scenes have five start poses), got {args.starts}")
+        changes["starts"] = args.starts
+    if args.steps is not None:
+        if args.steps < 1:
+            raise BenchConfigError(f"--steps must be at least 1, got {args.steps}")
+        changes["steps"] = args.steps
+    return dataclasses.replace(suite, **changes)
+
+
+def _raise_terminated(signum, frame) -> None:
+    raise Terminated()
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    import signal
+    import threading
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if threading.current_thread() is not threading.main_thread():
+        return _main(args)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        return _main(args)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _main(args) -> int:
+    out_dir = Path(args.out or f"runs/bench/{args.suite}")
+    try:
+        if args.report_only:
+            index = rebuild_report(out_dir)
+            print(f"[bench] wrote {index} and {out_dir / report.TABLES_FILE}")
+            return 0
+        suite = suite_from_args(args)
+        sweeps = dict(parse_sweep(text) for text in args.sweep)
+        for name in sweeps:
+            if not set(SWEEPS[name].strategies) & set(suite.strategies):
+                raise BenchConfigError(f"--sweep {name} applies to {', '.join(SWEEPS[name].strategies)}, "
+                                       "none of which is among the strategies")
+        if args.planner is not None:
+            from magician.schemas.keys import check_name
+
+            try:
+                check_name(args.planner)
+            except ValueError as exc:
+                raise BenchConfigError(str(exc)) from None
+        runs = plan_runs(suite, args.seed, sweeps)
+        scenes = BenchScenes(args.seed, out_dir, args.cache_dir, suite.novel_views, suite.novel_candidates,
+                             novel_views=not args.no_novel_views, progress=not args.no_progress)
+        for name in suite.scenes:
+            if scenes.scene(name).spec.n_starts < suite.starts:
+                raise BenchConfigError(f"scene {name} has only {scenes.scene(name).spec.n_starts} start poses")
+        out_dir.mkdir(parents=True, exist_ok=True)
+        print(f"[bench] {suite.description}" if not (args.scenes or args.strategies or args.starts or args.steps)
+              else f"[bench] suite {suite.name} with {', '.join(suite.scenes)}; {', '.join(suite.strategies)}; "
+              f"{suite.starts} starts; {suite.steps} steps")
+        if not args.plan_timeout > 0:
+            raise BenchConfigError(f"--plan-timeout must be positive, got {args.plan_timeout}")
+        if args.daemon_threads is not None and (args.connect or args.daemon_threads < 1):
+            raise BenchConfigError("--daemon-threads wants N >= 1 and applies only to the daemon magician-bench starts")
+        with PlannerConnection(args.connect, args.planner, args.device, out_dir, threads=args.daemon_threads) as connection:
+            outcome = run_bench(suite, runs, out_dir, connection, scenes, plan_timeout=args.plan_timeout,
+                                progress=not args.no_progress)
+        if outcome.interrupted:
+            return 143 if outcome.interrupted == "SIGTERM" else 130
+        print(f"[bench] {outcome.finished} runs finished, {outcome.failed} failed, {outcome.skipped} skipped "
+              f"in {_duration(outcome.wall_s)}; report: {out_dir / report.INDEX_FILE}")
+        return 1 if outcome.failed else 0
+    except BenchConfigError as exc:
+        print(f"magician-bench: {exc}", file=sys.stderr)
+        return 2
+    except BenchError as exc:
+        print(f"magician-bench: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt as exc:  # before the first run (loading scenes, starting the daemon)
+        print("magician-bench: interrupted", file=sys.stderr)
+        return 143 if isinstance(exc, Terminated) else 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

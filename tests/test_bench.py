@@ -1,0 +1,370 @@
+"""``magician-bench``: the quick suite end to end (real daemon over loopback Zenoh, real Embree),
+resuming, ``--report-only``, failures, Ctrl-C, and the table arithmetic on hand-made rows.
+
+The daemons these tests start run torch on one thread (``--daemon-threads 1``): on two cores shared
+with the bench process and other jobs, two torch threads made plans about 30x slower.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from magician.simulator import report
+from magician.simulator.bench import (
+    SUITES,
+    BenchConfigError,
+    PlannerSettings,
+    Run,
+    parse_sweep,
+    plan_runs,
+    run_key,
+)
+
+QUICK = SUITES["quick"]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def bench(*args: str, env: dict | None = None, timeout: float = 300.0) -> tuple[subprocess.CompletedProcess, float]:
+    """Run ``magician-bench`` (as ``python -m``, what the console script calls) and time it."""
+    t0 = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "magician.simulator.bench", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env)
+    return done, time.perf_counter() - t0
+
+
+def common(out: Path, cache: Path) -> list[str]:
+    return ["--out", str(out), "--cache-dir", str(cache), "--device", "cpu", "--daemon-threads", "1", "--no-progress"]
+
+
+def rows_of(out: Path) -> list[dict]:
+    return report.load_results(out / "results.jsonl")
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("gt-cache")
+
+
+@pytest.fixture(scope="module")
+def quick(tmp_path_factory, cache):
+    """The quick suite, run once for the module: (output folder, its wall time in seconds)."""
+    out = tmp_path_factory.mktemp("quick")
+    done, wall = bench("--suite", "quick", *common(out, cache))
+    assert done.returncode == 0, f"stdout:\n{done.stdout}\nstderr:\n{done.stderr}"
+    return out, wall, done.stdout
+
+
+# ---------------------------------------------------------------- the quick suite end to end
+
+
+def test_quick_suite_writes_one_row_per_scene_strategy_and_start(quick):
+    out, wall, _ = quick
+    rows = rows_of(out)
+    got = sorted((r["scene"], r["strategy"], r["start"]) for r in rows)
+    want = sorted((scene, strategy, start) for scene in QUICK.scenes for strategy in QUICK.strategies
+                  for start in range(QUICK.starts))
+    assert got == want
+    assert all(r["error"] is None and len(r["coverage"]) == QUICK.steps + 1 for r in rows)
+    assert {r["kind"] for r in rows} == {"outdoor", "indoor"}
+    assert {r["robot"] for r in rows if r["kind"] == "indoor"} == {"planar"}
+    assert wall < 300, f"the quick suite took {wall:.0f} s (its budget is 5 minutes)"
+
+
+def test_quick_suite_scores_every_run_on_the_scene_s_novel_views(quick):
+    out, _, _ = quick
+    rows = rows_of(out)
+    assert all(0.0 <= r["novel_view_coverage"] <= 1.0 for r in rows)
+    assert sorted(p.name.split("-")[0] for p in (out / "novel_views").glob("*.npz")) == sorted(QUICK.scenes)
+
+
+def test_quick_suite_tables_follow_the_supplementary_layout(quick):
+    out, _, _ = quick
+    tables = (out / "tables.md").read_text()
+    for heading in ("AUC (layout of supplementary Table 6)", "Final coverage (layout of supplementary Table 7)",
+                    "Std of the final coverage", "Novel-view coverage", "Refused moves", "Plan time"):
+        assert heading in tables
+    assert "| **Average** (outdoor) |" in tables and "| **Average** (indoor) |" in tables
+    assert "| Scene | magician | greedy | frontier | random |" in tables
+
+
+def test_quick_suite_figures_are_pngs_linked_from_the_index(quick):
+    out, _, _ = quick
+    index = (out / "index.md").read_text()
+    names = ["std_final_coverage.png"] + [f"{kind}_{scene}.png" for scene in QUICK.scenes for kind in ("curves", "trajectory")]
+    for name in names:
+        assert (out / name).read_bytes()[:8] == PNG_MAGIC, name
+        assert f"]({name})" in index, name
+    assert "](tables.md)" in index
+
+
+def test_quick_suite_prints_a_wall_time_estimate(quick):
+    _, _, stdout = quick
+    assert "[bench] estimate:" in stdout
+
+
+def test_a_rerun_skips_the_finished_runs(quick, cache):
+    out, wall, _ = quick
+    before = (out / "results.jsonl").read_text()
+    done, rerun = bench("--suite", "quick", *common(out, cache))
+    assert done.returncode == 0, done.stderr
+    assert (out / "results.jsonl").read_text() == before
+    assert f"{len(rows_of(out))} already in" in done.stdout and "0 to go" in done.stdout
+    assert rerun < 0.5 * wall, f"re-run took {rerun:.1f} s against {wall:.1f} s"
+
+
+def test_report_only_rebuilds_the_report_from_the_jsonl(quick, tmp_path):
+    out, _, _ = quick
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    (copy / "results.jsonl").write_text((out / "results.jsonl").read_text())
+    done, _ = bench("--report-only", "--out", str(copy))
+    assert done.returncode == 0, done.stderr
+    assert (copy / "tables.md").read_text() == (out / "tables.md").read_text()
+    for scene in QUICK.scenes:
+        assert (copy / f"trajectory_{scene}.png").read_bytes()[:8] == PNG_MAGIC
+    assert (copy / "index.md").read_text() == (out / "index.md").read_text()
+
+
+def test_report_only_without_results_is_a_clear_error(tmp_path):
+    done, _ = bench("--report-only", "--out", str(tmp_path / "nothing"))
+    assert done.returncode == 2 and "no results" in done.stderr
+
+
+# ---------------------------------------------------------------- failures and Ctrl-C
+
+
+def test_the_bench_runs_against_a_daemon_given_by_connect(daemon, tmp_path, cache):
+    out = tmp_path / "out"
+    done, _ = bench("--suite", "quick", "--scenes", "statue", "--strategies", "random", "--steps", "2", "--no-novel-views",
+                    "--connect", daemon.endpoint, "--planner", daemon.planner, "--out", str(out), "--cache-dir", str(cache),
+                    "--no-progress")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert [(r["strategy"], r["error"], r["daemon_threads"]) for r in rows_of(out)] == [("random", None, None)]
+    assert not (out / "service.log").exists(), "no daemon of its own"
+
+
+def test_a_daemon_that_cannot_start_is_a_clear_error_with_its_log(tmp_path, cache):
+    torch = pytest.importorskip("torch")
+    if torch.cuda.is_available():
+        pytest.skip("needs a machine without CUDA")
+    args = ["--suite", "quick", "--scenes", "statue", "--strategies", "random", "--steps", "1", "--no-novel-views",
+            "--out", str(tmp_path), "--cache-dir", str(cache), "--device", "cuda", "--no-progress"]
+    done, wall = bench(*args)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "no planner daemon" in done.stderr and "exited with code 2" in done.stderr
+    assert "--device cuda requested" in done.stderr  # the daemon's own words, from its log
+    assert wall < 50, "reported when the daemon exits, not after the 60 s ready timeout"
+
+
+def test_connect_and_device_exclude_each_other(tmp_path):
+    done, _ = bench("--connect", "tcp/127.0.0.1:1", "--device", "cpu", "--out", str(tmp_path))
+    assert done.returncode == 2 and "not allowed with argument" in done.stderr
+
+
+
+
+def test_a_failed_run_is_recorded_and_retried_by_the_next_invocation(tmp_path, cache):
+    out = tmp_path / "out"
+    args = ["--suite", "quick", "--scenes", "statue", "--strategies", "random", "frontier", "--steps", "2",
+            "--no-novel-views", *common(out, cache)]
+    done, _ = bench(*args, "--plan-timeout", "0.000001")
+    assert done.returncode == 1, done.stdout + done.stderr
+    rows = rows_of(out)
+    assert len(rows) == 2 and all(r["error"].startswith("PlannerTimeout") for r in rows), rows
+    assert "## Failed runs" in (out / "tables.md").read_text()
+
+    done, _ = bench(*args)
+    assert done.returncode == 0, done.stderr
+    rows = rows_of(out)
+    assert len(rows) == 4 and [r["error"] for r in rows[2:]] == [None, None]
+    assert "## Failed runs" not in (out / "tables.md").read_text()
+
+
+def _processes_with(text: str) -> list[int]:
+    """Pids whose command line contains ``text`` (Linux /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text in (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+@pytest.mark.parametrize("signum, rc", [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"])
+def test_an_interrupt_keeps_the_finished_runs_and_stops_the_daemon(tmp_path, cache, signum, rc):
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "magician.simulator.bench", "--suite", "quick", "--scenes", "statue",
+           "--strategies", "random", "magician", "--steps", "40", "--no-novel-views", *common(out, cache)]
+    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    planner = f"bench-{process.pid}"
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and not (out / "results.jsonl").exists():
+        time.sleep(0.5)  # the random run finishes first; the magician run is then under way
+    assert (out / "results.jsonl").exists(), "no run finished in time"
+    assert _processes_with(f"--planner {planner}"), "the bench's daemon is not running"
+    process.send_signal(signum)
+    stdout, stderr = process.communicate(timeout=60)
+    assert process.returncode == rc, stdout + stderr
+    assert "interrupted" in stdout
+    assert [r["strategy"] for r in rows_of(out)] == ["random"]
+    assert not _processes_with(f"--planner {planner}"), "the daemon outlived the bench"
+
+
+# ---------------------------------------------------------------- planning the runs
+
+
+def test_sweeps_add_runs_for_the_strategies_they_mean_something_for():
+    runs = plan_runs(QUICK, seed=0, sweeps={"horizon": [15], "proxy_density": [2.0]})
+    extra = [r for r in runs if r.sweep]
+    assert {(r.strategy, r.sweep) for r in extra} == {
+        ("magician", (("horizon", 15),)), ("magician", (("proxy_density", 2.0),)), ("greedy", (("proxy_density", 2.0),))}
+    assert all(r.settings == QUICK.planner.replace(**dict(r.sweep)) for r in extra)
+    assert len(extra) == 3 * len(QUICK.scenes) * QUICK.starts
+
+
+def test_a_sweep_value_equal_to_the_base_setting_is_the_base_run():
+    base = plan_runs(QUICK, seed=0, sweeps={})
+    assert plan_runs(QUICK, seed=0, sweeps={"horizon": [QUICK.planner.horizon]}) == base
+
+
+def test_the_base_grid_is_start_major():
+    runs = plan_runs(SUITES["default"], seed=0, sweeps={})
+    assert [r.start for r in runs] == sorted(r.start for r in runs)
+    first_pass = runs[: len(SUITES["default"].scenes) * 4]
+    assert {r.scene for r in first_pass} == set(SUITES["default"].scenes)
+
+
+def test_the_default_suite_has_six_outdoor_and_three_indoor_scenes():
+    from magician.simulator.scenes import BUILTIN_SCENES
+
+    suite = SUITES["default"]
+    indoor = [s for s in suite.scenes if BUILTIN_SCENES[s](0).metadata.get("kind") == "indoor"]
+    assert len(indoor) >= 3 and len(suite.scenes) - len(indoor) >= 6
+    assert (suite.starts, suite.steps, suite.strategies) == (5, 100, ("magician", "greedy", "frontier", "random"))
+
+
+def test_a_run_key_does_not_depend_on_how_a_default_was_spelt():
+    spelt = PlannerSettings(horizon=PlannerSettings().horizon, proxy_density=1)
+
+    class Scene:
+        name, hash = "statue", "abc"
+
+    assert Run("statue", "magician", 0, 8, 0, spelt).key(Scene) == Run("statue", "magician", 0, 8, 0, PlannerSettings()).key(Scene)
+    assert run_key("statue", "abc", "magician", 0, 8, 0, {"horizon": 15}) != run_key("statue", "abc", "magician", 0, 8, 0, {"horizon": 10})
+
+
+@pytest.mark.parametrize("text", ["horizon", "depth=3", "horizon=ten", "proxy_density="])
+def test_a_bad_sweep_is_a_clear_error(text):
+    with pytest.raises(BenchConfigError):
+        parse_sweep(text)
+
+
+def test_invalid_planner_settings_are_rejected_once_at_the_boundary():
+    with pytest.raises(BenchConfigError, match="execute_steps"):
+        PlannerSettings(horizon=3, execute_steps=5)
+    assert parse_sweep("proxy-density=0.5,1,1,2") == ("proxy_density", [0.5, 1.0, 2.0])
+
+
+# ---------------------------------------------------------------- the table arithmetic
+
+
+def _row(scene: str, kind: str, strategy: str, start: int, auc: float, final: float, **extra) -> dict:
+    settings = PlannerSettings().as_dict()
+    return {"key": f"{scene}/{strategy}/{start}", "scene": scene, "kind": kind, "strategy": strategy, "start": start,
+            "steps": 10, "seed": 0, "settings": settings, "base_settings": settings, "sweep": {}, "error": None,
+            "auc": auc, "final_coverage": final, "refused_moves": 0, "plan_times_s": [0.1], "wall_time_s": 1.0,
+            "coverage": [0.0, final], **extra}
+
+
+HAND_MADE = [
+    _row("a", "outdoor", "magician", 0, 0.5, 0.9), _row("a", "outdoor", "magician", 1, 0.7, 0.7),
+    _row("b", "outdoor", "magician", 0, 0.2, 0.4), _row("b", "outdoor", "magician", 1, 0.4, 0.6),
+    _row("a", "outdoor", "random", 0, 0.1, 0.2),
+    _row("c", "indoor", "magician", 0, 0.3, 0.5),
+]
+
+
+def test_cells_are_the_mean_and_population_std_over_starts():
+    stats = report.cell_stats(HAND_MADE, "auc")
+    assert stats[("a", "magician")].mean == pytest.approx(0.6, abs=1e-12)
+    assert stats[("a", "magician")].std == pytest.approx(0.1, abs=1e-12)  # ddof = 0
+    assert stats[("a", "random")] == report.Stat(0.1, 0.0, 1)
+
+
+def test_the_average_row_is_the_mean_of_scene_means_and_of_scene_stds():
+    stats = report.cell_stats(HAND_MADE, "auc")
+    avg = report.group_average(stats, ["a", "b"], "magician")
+    assert (avg.mean, avg.std, avg.n) == (pytest.approx(0.45, abs=1e-12), pytest.approx(0.1, abs=1e-12), 2)
+    assert report.group_average(stats, ["a", "b"], "random").n == 1  # random ran on one of the two scenes
+
+
+def test_the_metric_table_groups_outdoor_and_indoor_with_average_rows():
+    table = report.metric_table(HAND_MADE, "auc")
+    lines = table.splitlines()
+    assert lines[0] == "| Scene | magician | random |"
+    assert "| a | 0.600 ± 0.100 | 0.100 ± 0.000 (n=1) |" in lines
+    assert "| **Average** (outdoor) | 0.450 ± 0.100 | 0.100 ± 0.000 (1/2 scenes) |" in lines
+    assert "| **Average** (indoor) | 0.300 ± 0.000 | – |" in lines
+    assert "| **Average** (all) | 0.400 ± 0.067 | 0.100 ± 0.000 (1/3 scenes) |" in lines
+    assert lines.index("| **Outdoor** |  |  |") < lines.index("| a | 0.600 ± 0.100 | 0.100 ± 0.000 (n=1) |")
+
+
+def test_the_std_table_averages_the_per_scene_stds_of_final_coverage():
+    table = report.std_table(HAND_MADE)
+    assert "| a | 0.100 | 0.000 |" in table and "| b | 0.100 | – |" in table
+    assert "| **Average** | 0.067 | 0.000 |" in table
+
+
+def test_sweep_tables_use_the_base_runs_at_the_base_value():
+    base = PlannerSettings().as_dict()
+    swept = {**base, "horizon": 20}
+    rows = [_row("a", "outdoor", "magician", 0, 0.5, 0.9), _row("a", "outdoor", "magician", 1, 0.7, 0.7),
+            {**_row("a", "outdoor", "magician", 0, 0.8, 1.0), "key": "h20", "settings": swept, "sweep": {"horizon": 20}}]
+    (title, table), = report.sweep_tables(rows)
+    assert title.startswith("horizon")
+    assert "| horizon | 10 | 20 |" in table
+    assert "| magician AUC | 0.600 ± 0.100 | 0.800 ± 0.000 |" in table
+    assert "| magician runs | 2 | 1 |" in table
+
+
+def test_a_failed_run_is_listed_not_averaged_and_a_later_success_supersedes_it():
+    failed = {**_row("a", "outdoor", "magician", 0, 0.0, 0.0), "error": "PlannerTimeout: slow"}
+    assert report.failures(HAND_MADE + [failed]) == []  # key a/magician/0 finished
+    lone = {**failed, "key": "other"}
+    assert report.failures(HAND_MADE + [lone]) == [lone]
+    assert report.cell_stats(report.successful(HAND_MADE + [lone]), "auc") == report.cell_stats(HAND_MADE, "auc")
+
+
+def test_a_torn_last_line_is_skipped_and_the_next_row_starts_a_fresh_line(tmp_path):
+    from magician.simulator.bench import ResultStore
+
+    path = tmp_path / "results.jsonl"
+    path.write_text(json.dumps(HAND_MADE[0]) + "\n" + '{"key": "torn", "sc')
+    with pytest.warns(UserWarning, match="not valid JSON"):
+        store = ResultStore(path)
+    store.append(HAND_MADE[1])
+    with pytest.warns(UserWarning):
+        assert [r["key"] for r in report.load_results(path)] == [HAND_MADE[0]["key"], HAND_MADE[1]["key"]]
+
+
+def test_the_report_of_hand_made_rows_links_every_figure_it_draws(tmp_path):
+    swept = {**PlannerSettings().as_dict(), "horizon": 20}
+    rows = HAND_MADE + [{**_row("a", "outdoor", "magician", 0, 0.8, 1.0), "key": "h20", "settings": swept,
+                         "sweep": {"horizon": 20}}]
+    index = report.write_report(tmp_path, rows)  # no scene_of: no trajectory figures
+    text = index.read_text()
+    for name in ("std_final_coverage.png", "curves_a.png", "curves_b.png", "curves_c.png"):
+        assert (tmp_path / name).read_bytes()[:8] == PNG_MAGIC and f"]({name})" in text
+    assert not list(tmp_path.glob("trajectory_*.png"))
+    tables = (tmp_path / "tables.md").read_text()
+    assert "## Sweeps" in tables and "| horizon | 10 | 20 |" in tables
