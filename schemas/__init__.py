@@ -4,7 +4,7 @@ expressions, error codes, geometric conventions and the protocol version.
 Importing this package needs only numpy, pydantic and msgpack.
 """
 
-from .action_space import ActionSpace, DroneGridSpace, GridIndex, PlanarSpace, PlanarState
+from .action_space import ActionSpace, DroneGridSpace, GridIndex, PlanarSpace, PlanarState, snap_to_space
 from .codec import ALLOWED_DTYPES, CodecError, decode_array, encode_array, pack, unpack
 from .errors import ErrorBody, ErrorCode
 from .geometry import (

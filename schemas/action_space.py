@@ -155,3 +155,11 @@ class PlanarSpace(BaseModel):
 
 
 ActionSpace = Annotated[Union[DroneGridSpace, PlanarSpace], Field(discriminator="kind")]
+
+
+def snap_to_space(space: Union[DroneGridSpace, PlanarSpace], T_wc: np.ndarray):
+    """The action-space state of a camera-to-world pose: the drone's nearest grid index, or the
+    planar robot's (x, y, yaw). Shared by the planner and the simulator, so both agree on it."""
+    if isinstance(space, DroneGridSpace):
+        return space.nearest_index(T_wc)
+    return space.state_of(T_wc)

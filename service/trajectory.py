@@ -7,19 +7,12 @@ from typing import TYPE_CHECKING, Hashable
 
 import numpy as np
 
-from magician.schemas import ActionSpace, Beam, DroneGridSpace, PlanParams, PlanResult, PlanStats, PlanStatus
+from magician.schemas import ActionSpace, Beam, PlanParams, PlanResult, PlanStats, PlanStatus, snap_to_space
 
 from .search import state_key
 
 if TYPE_CHECKING:
     from .session_state import SessionState
-
-
-def snap_to_space(space: ActionSpace, T_wc: np.ndarray) -> Hashable:
-    """The action-space state closest to the camera-to-world pose ``T_wc``."""
-    if isinstance(space, DroneGridSpace):
-        return space.nearest_index(T_wc)
-    return space.state_of(T_wc)
 
 
 def visited_keys(space: ActionSpace, poses) -> set[Hashable]:

@@ -20,7 +20,7 @@ from typing import Optional
 import numpy as np
 
 from magician.client import PlannerClient
-from magician.schemas import ActionSpace, DroneGridSpace, PlannerOptions, PlanParams, PlanStatus, SessionSpec, depth_to_points
+from magician.schemas import ActionSpace, PlannerOptions, PlanParams, PlanStatus, SessionSpec, depth_to_points, snap_to_space
 
 from .metrics import CoverageTracker, auc, final_coverage
 from .novel_views import NovelViews
@@ -197,12 +197,6 @@ def run_episode(
         extra=extra,
     )
 
-
-def snap_to_space(space: ActionSpace, T_wc: np.ndarray):
-    """The action-space state of a pose: the drone's nearest grid index, the planar (x, y, yaw)."""
-    if isinstance(space, DroneGridSpace):
-        return space.nearest_index(T_wc)
-    return space.state_of(T_wc)
 
 
 def execute_action(space: ActionSpace, T_wc: np.ndarray, action: str) -> Optional[np.ndarray]:
