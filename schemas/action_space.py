@@ -71,7 +71,10 @@ class DroneGridSpace(BaseModel):
         return 2.0 * math.pi * np.arange(self.n_azimuth) / self.n_azimuth
 
     def position(self, ix: int, iy: int, iz: int) -> np.ndarray:
-        return np.asarray(self.camera_box.min) + (np.array([ix, iy, iz]) + 0.5) * self.step
+        # Plain floats: the planner's search asks for thousands of positions a plan.
+        lo, hi = self.camera_box.min, self.camera_box.max
+        return np.array([lo[k] + (i + 0.5) * ((hi[k] - lo[k]) / n)
+                         for k, (i, n) in enumerate(((ix, self.nx), (iy, self.ny), (iz, self.nz)))])
 
     def positions(self) -> np.ndarray:
         """All grid positions, shape [nx, ny, nz, 3]."""

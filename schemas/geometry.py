@@ -168,15 +168,16 @@ def pose_from_angles(position: Any, elevation: float, azimuth: float) -> np.ndar
     The camera +X axis stays horizontal (right of the view direction) and +Y points downwards, as
     for a level OpenCV camera; |elevation| must stay below 90 degrees.
     """
-    z = look_direction(elevation, azimuth)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    norm = np.linalg.norm(x)
-    if norm < 1e-9:
+    # Closed form of x = normalise(z x up), y = z x x: the planner builds thousands of poses a plan.
+    ce, se = math.cos(elevation), math.sin(elevation)
+    ca, sa = math.cos(azimuth), math.sin(azimuth)
+    if abs(ce) < 1e-9:
         raise ValueError("elevation of +-90 degrees has no defined heading")
-    x /= norm
-    y = np.cross(z, x)
+    sign = 1.0 if ce > 0 else -1.0
     T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2] = x, y, z
+    T[:3, 0] = (sign * sa, -sign * ca, 0.0)
+    T[:3, 1] = (sign * se * ca, sign * se * sa, -sign * ce)
+    T[:3, 2] = (ce * ca, ce * sa, se)
     T[:3, 3] = np.asarray(position, dtype=np.float64)
     return T
 

@@ -19,7 +19,7 @@ from magician.schemas import Beam, Intrinsics, PlanParams, PlanResult, PlanStats
 from .collision import CollisionChecker
 from .gain import ViewEffect, depth_threshold, depth_weight, split_view_effects
 from .gaussians import ImaginedGaussians, build_gaussians
-from .render import render_batch
+from .render import GaussianBlocks, gaussian_blocks, render_batch
 from .search import beam_search
 from .trajectory import plan_result, snap_to_space, visited_keys
 
@@ -37,16 +37,18 @@ cut the render time of a plan by about a third on the castle benchmark (bench/pl
 
 
 def render_effects(
-    gaussians: ImaginedGaussians, poses: np.ndarray, intrinsics: Intrinsics, d_th: float, max_range: float
+    gaussians: ImaginedGaussians, poses: np.ndarray, intrinsics: Intrinsics, d_th: float, max_range: float,
+    blocks: GaussianBlocks | None = None,
 ) -> list[ViewEffect]:
-    """Render ``poses`` [B, 4, 4] once and return what each view means to the linear gain."""
+    """Render ``poses`` [B, 4, 4] once and return what each view means to the linear gain (``blocks``:
+    :func:`gaussian_blocks` of ``gaussians``, to build them once per plan)."""
     if len(gaussians) == 0:
         empty = torch.zeros(0, dtype=torch.long, device=gaussians.means.device)
         return [ViewEffect(empty, empty.float(), empty) for _ in range(len(poses))]
     c2w = torch.as_tensor(np.asarray(poses), dtype=torch.float32, device=gaussians.means.device)
     out = render_batch(
         gaussians.means, gaussians.opacities, gaussians.scale, c2w, intrinsics,
-        pixel_weight=lambda depth: depth_weight(depth, d_th, max_range), max_range=max_range, **PLANNING_RENDER,
+        pixel_weight=lambda depth: depth_weight(depth, d_th, max_range), max_range=max_range, blocks=blocks, **PLANNING_RENDER,
     )
     return split_view_effects(len(poses), out.contrib_view, out.contrib_gaussian, out.contrib_value,
                               out.seen_view, out.seen_gaussian)
@@ -55,15 +57,7 @@ def render_effects(
 def obstacle_points(state: "SessionState", voxel: float, extra: torch.Tensor | None = None) -> np.ndarray:
     """Observed surface points (one per ``voxel`` metres) plus ``extra`` [K, 3] points (the occupied
     Gaussian centres), as [M, 3] float64 for the collision checker."""
-    points = state.map.points
-    if len(points):
-        cell = torch.floor((points - points.min(0).values) / voxel).long()
-        dims = cell.max(0).values + 1
-        key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-        _, inverse = torch.unique(key, return_inverse=True)
-        first = torch.full((int(inverse.max()) + 1,), len(key), dtype=torch.long, device=key.device)
-        first = first.scatter_reduce(0, inverse, torch.arange(len(key), device=key.device), reduce="amin")
-        points = points[torch.sort(first).values]  # the first point of each voxel, in map order
+    points = state.map.thinned(voxel)
     if extra is not None:
         points = torch.cat([points, extra.to(points.device)])
     return points.cpu().numpy().astype(np.float64)
@@ -90,9 +84,10 @@ def plan_beam_search(state: "SessionState", params: PlanParams, return_beams: bo
     d_th = depth_threshold(spec.bounds)
     camera = spec.planning_camera
     space = spec.action_space
+    blocks = gaussian_blocks(gaussians.means, gaussians.opacities, gaussians.scale) if len(gaussians) else None
     result = beam_search(
         space, snap_to_space(space, state.current_pose), gaussians.novelty,
-        lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range),
+        lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range, blocks),
         checker, beam_width, horizon, frozenset(visited_keys(space, state.camera_poses)), params.discount,
     )
     best = result.best

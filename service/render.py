@@ -1,7 +1,10 @@
-"""Batched renderer of isotropic "Imagined Gaussians" for the planner (DESIGN §6.5), pure torch.
+"""Batched renderer of isotropic "Imagined Gaussians" for the planner (DESIGN §6.5).
 
 One functional entry point, :func:`render_batch`: tensors in, tensors out, batched over cameras,
-CPU or CUDA (every tensor is created on ``means.device``). ``tests/reference_renderer.py`` is the slow
+CPU or CUDA (every tensor is created on ``means.device``). Two implementations of the same
+semantics: the tensor path here (pure torch, any device) and the compiled CPU path of
+:mod:`magician.service.render_compiled` (numba), which ``method="auto"`` picks on a CPU: on the
+castle benchmark (2 cores) it renders a plan's views about 4x faster (bench/plan_latency.py). ``tests/reference_renderer.py`` is the slow
 literal implementation of the same semantics and ``tests/test_render.py`` compares the two.
 
 Semantics (exact; the reference implements them literally)
@@ -35,8 +38,8 @@ OpenCV camera frame (+X right, +Y down, +Z forward).
   blended at least once in view b; "seen" = blended at some pixel with T before it > 0.5. Hence
   ``sum_p W(p) I(p) == sum_i n_i c_i(b)`` for every view.
 
-Algorithm (``method="front_to_back"``, the default; chosen by ``bench/render_alternatives.py``)
-----------------------------------------------------------------------------------------------
+Algorithm of the tensor path (``method="front_to_back"``, the default on CUDA)
+----------------------------------------------------------------------------
 1. :func:`project_gaussians`: Gaussians are grouped into spatial blocks; a block is dropped for a
    view when its bounding sphere fails the near/far planes or four conservative side planes (the
    footprint's worst-case half-width is linear in z, so "footprint touches the image" implies a
@@ -65,7 +68,7 @@ it lingers at T ~ 1e-3 collecting faint fragments (about 12 blended fragments pe
 eager on this CPU and is not offered.
 
 Precision: float32 throughout, except the camera inversion and the running log-transmittance sum
-(float64). Device: every tensor is created on ``means.device``; the code has no CPU-only path.
+(float64). Device: every tensor is created on ``means.device``; the tensor path has no CPU-only code.
 """
 
 from __future__ import annotations
@@ -91,7 +94,9 @@ PAD = PATCH_SIDES[-1]
 """Canvas padding (right and bottom, pixels): a patch that starts inside the image stays inside the
 padded canvas, where padding pixels are never live, so no per-fragment bounds test is needed."""
 _VIEW_BITS, _Z_BITS, _INDEX_BITS = 9, 31, 23  # sort key (view, z, Gaussian index) in 63 bits
-METHODS = ("front_to_back", "tiles")
+METHODS = ("front_to_back", "tiles", "compiled")
+"""Compositors; ``method="auto"`` (the default) is ``compiled`` on a CPU with numba installed, else
+``front_to_back``."""
 
 
 @dataclass
@@ -132,10 +137,11 @@ def render_batch(
     dilation: float = 0.3,
     fov_clamp: Optional[float] = 1.3,
     t_stop: float = T_STOP,
-    method: str = "front_to_back",
+    method: str = "auto",
     view_chunk: int = 64,
     chunk: int = 128,
     growth: float = 1.25,
+    blocks: Optional["GaussianBlocks"] = None,
 ) -> RenderOutput:
     """Render B views of N isotropic Gaussians (semantics in the module docstring).
 
@@ -154,13 +160,19 @@ def render_batch(
     fov_clamp: widening of the image's angular extent at which the EWA Jacobian is clamped
         (3DGS uses 1.3); None for the unclamped Jacobian.
     t_stop: early-termination transmittance in (0, 0.5) (3DGS: 1e-4; see the module docstring).
-    method: "front_to_back" (default, fastest) or "tiles" (the 3DGS-style alternative).
+    method: "auto" (default: "compiled" on a CPU with numba, else "front_to_back"), "front_to_back"
+        (tensor passes, any device), "tiles" (the 3DGS-style alternative) or "compiled" (numba, CPU;
+        :mod:`magician.service.render_compiled`).
     view_chunk: views rendered together; bounds memory (castle benchmark, 300 views: peak RSS
         growth 110-430 MB with 64, from 57 x 32 at 1 m spacing to 114 x 64 at 0.7 m).
     chunk, growth: depth-rank window of the first front-to-back round and its growth per round.
+    blocks: :func:`gaussian_blocks` of these means, opacities and scale, when the caller renders the
+        same Gaussians many times (the planner: once per search step); built here otherwise.
     """
+    if method == "auto":
+        method = resolve_method(means.device)
     if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+        raise ValueError(f"unknown method {method!r}; expected 'auto' or one of {METHODS}")
     if not 0.0 < t_stop < T_MEDIAN:
         raise ValueError(f"t_stop must be in (0, {T_MEDIAN}), got {t_stop}")
     if not 1 <= view_chunk <= 1 << _VIEW_BITS:
@@ -176,7 +188,8 @@ def render_batch(
     c2w = c2w.to(device=device).reshape(-1, 4, 4)
     # Invert in float64 so near-the-camera Gaussians do not inherit float32 inversion error.
     w2c = torch.linalg.inv(c2w.to(torch.float64)).to(torch.float32)
-    blocks = build_blocks(means, opacities, cell=8.0 * scale)
+    if blocks is None:
+        blocks = gaussian_blocks(means, opacities, scale)
     H, W = intrinsics.height, intrinsics.width
 
     # Canvas pixel indices are int32: keep a chunk's padded canvas below 2^31 pixels.
@@ -185,21 +198,20 @@ def render_batch(
     meta: dict = {}
     for first in range(0, w2c.shape[0], view_chunk):
         views = w2c[first:first + view_chunk]
-        splats = project_gaussians(means, opacities, scale, views, intrinsics, blocks,
-                                   near=near, max_range=max_range, dilation=dilation, fov_clamp=fov_clamp)
-        if method == "front_to_back":
-            canvas, fragments, counters = composite_front_to_back(splats, views.shape[0], H, W, t_stop=t_stop,
-                                                                  chunk=chunk, growth=growth)
-        else:
-            from .render_tiles import composite_tiles  # the benchmark's alternative; imports this module
+        if method == "compiled":
+            from .render_compiled import render_chunk  # imports this module
 
-            canvas, fragments, counters = composite_tiles(splats, views.shape[0], H, W, t_stop=t_stop)
-        part = resolve_outputs(splats, canvas, fragments, n_gaussians, H, W, novelty, pixel_weight)
+            part, counters = render_chunk(means, opacities, scale, views, intrinsics, blocks, novelty=novelty,
+                                          pixel_weight=pixel_weight, near=near, max_range=max_range,
+                                          dilation=dilation, fov_clamp=fov_clamp, t_stop=t_stop)
+        else:
+            part, counters = _render_chunk_tensors(means, opacities, scale, views, intrinsics, blocks, method,
+                                                   novelty=novelty, pixel_weight=pixel_weight, near=near,
+                                                   max_range=max_range, dilation=dilation, fov_clamp=fov_clamp,
+                                                   t_stop=t_stop, chunk=chunk, growth=growth)
         part.contrib_view += first
         part.seen_view += first
         parts.append(part)
-        counters.update(pairs=splats.z.numel(), candidates=splats.n_candidates,
-                        blended=fragments.pixel.numel())
         for key, value in counters.items():
             meta[key] = meta.get(key, 0) + value
     if not parts:  # B = 0
@@ -215,6 +227,45 @@ def render_batch(
         contrib_value=cat("contrib_value"), seen_view=cat("seen_view"), seen_gaussian=cat("seen_gaussian"),
         meta=meta,
     )
+
+
+def _render_chunk_tensors(means, opacities, scale, views, intrinsics, blocks, method, *, novelty, pixel_weight,
+                          near, max_range, dilation, fov_clamp, t_stop, chunk, growth) -> tuple[RenderOutput, dict]:
+    """One chunk of views by the tensor path: project, composite (front to back or tiles), resolve."""
+    H, W = intrinsics.height, intrinsics.width
+    splats = project_gaussians(means, opacities, scale, views, intrinsics, blocks,
+                               near=near, max_range=max_range, dilation=dilation, fov_clamp=fov_clamp)
+    if method == "front_to_back":
+        canvas, fragments, counters = composite_front_to_back(splats, views.shape[0], H, W, t_stop=t_stop,
+                                                              chunk=chunk, growth=growth)
+    else:
+        from .render_tiles import composite_tiles  # the benchmark's alternative; imports this module
+
+        canvas, fragments, counters = composite_tiles(splats, views.shape[0], H, W, t_stop=t_stop)
+    part = resolve_outputs(splats, canvas, fragments, means.shape[0], H, W, novelty, pixel_weight)
+    counters.update(pairs=splats.z.numel(), candidates=splats.n_candidates, blended=fragments.pixel.numel())
+    return part, counters
+
+
+def resolve_method(device: torch.device) -> str:
+    """What ``method="auto"`` means on ``device``: the compiled compositor where it runs (a CPU with
+    numba installed), else the tensor one."""
+    if torch.device(device).type == "cpu":
+        from .render_compiled import AVAILABLE
+
+        if AVAILABLE:
+            return "compiled"
+    return "front_to_back"
+
+
+def warm_up_renderer(device: torch.device) -> str:
+    """Render one Gaussian in one tiny view with ``method="auto"`` on ``device`` (compiles or loads the
+    numba kernels, initialises CUDA); returns the method ``auto`` uses there."""
+    camera = Intrinsics(width=8, height=6, fx=6.0, fy=6.0, cx=4.0, cy=3.0)
+    means = torch.tensor([[0.0, 0.0, 3.0]], device=device)
+    render_batch(means, torch.tensor([0.9], device=device), 0.3, torch.eye(4, device=device)[None], camera,
+                 novelty=torch.ones(1, device=device))
+    return resolve_method(device)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -238,6 +289,12 @@ class GaussianBlocks:
     centre: Tensor
     radius: Tensor
     max_cutoff: float
+
+
+def gaussian_blocks(means: Tensor, opacities: Tensor, scale: float) -> GaussianBlocks:
+    """The culling blocks :func:`render_batch` uses for N Gaussians ([N, 3] means, [N] opacities) of
+    std ``scale``; pass them back as ``render_batch(..., blocks=)`` to render them again."""
+    return build_blocks(means.to(torch.float32).reshape(-1, 3), opacities.to(torch.float32).reshape(-1), cell=8.0 * scale)
 
 
 def build_blocks(means: Tensor, opacities: Tensor, cell: float) -> GaussianBlocks:
@@ -287,6 +344,41 @@ class Splats:
     n_candidates: int
 
 
+def visible_blocks(
+    scale: float,
+    w2c: Tensor,
+    intrinsics: Intrinsics,
+    blocks: GaussianBlocks,
+    *,
+    near: float,
+    max_range: float,
+    dilation: float,
+    fov_clamp: Optional[float],
+) -> Tensor:
+    """[B, K] bool: block k may hold a Gaussian whose footprint reaches view b (conservative)."""
+    fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
+    W, H = intrinsics.width, intrinsics.height
+    R, t = w2c[:, :3, :3], w2c[:, :3, 3]
+    # A pair can only reach the image if u + h_u >= 0, u - h_u <= W (same in v), where
+    # the footprint half-width h_u = sqrt(cutoff Sigma_uu) <= (a0 + a1 z) / z with the clamped
+    # Jacobian; times z > 0 these are linear in (x, y, z): planes, tested on each block's sphere.
+    centre = torch.einsum("bij,kj->bki", R, blocks.centre) + t[:, None, :]  # [B, K, 3] camera frame
+    bx, by, bz = centre.unbind(-1)
+    r = blocks.radius[None, :]
+    keep = (bz + r > near) & (bz - r <= max_range)
+    if fov_clamp is not None and blocks.max_cutoff > 0:
+        lim_x = max(abs(-(fov_clamp - 1) / 2 * W - cx), abs((fov_clamp + 1) / 2 * W - cx)) / fx
+        lim_y = max(abs(-(fov_clamp - 1) / 2 * H - cy), abs((fov_clamp + 1) / 2 * H - cy)) / fy
+        root_cut = math.sqrt(blocks.max_cutoff)
+        a1 = root_cut * math.sqrt(max(dilation, 0.0))
+        for f, c, size, lim, coord in ((fx, cx, W, lim_x, bx), (fy, cy, H, lim_y, by)):
+            a0 = root_cut * scale * f * math.sqrt(1.0 + lim * lim)
+            # u + h_u >= 0:  f x + (c + a1) z + a0 >= 0;  u - h_u <= size:  -f x + (size - c + a1) z + a0 >= 0
+            for sign, offset in ((1.0, c + a1), (-1.0, size - c + a1)):
+                keep &= sign * f * coord + offset * bz + a0 + math.hypot(f, offset) * r >= 0
+    return keep
+
+
 def project_gaussians(
     means: Tensor,
     opacities: Tensor,
@@ -305,25 +397,9 @@ def project_gaussians(
     B = w2c.shape[0]
     fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
     W, H = intrinsics.width, intrinsics.height
-    R, t = w2c[:, :3, :3], w2c[:, :3, 3]
 
-    # Block culling. A pair can only reach the image if u + h_u >= 0, u - h_u <= W (same in v), where
-    # the footprint half-width h_u = sqrt(cutoff Sigma_uu) <= (a0 + a1 z) / z with the clamped
-    # Jacobian; times z > 0 these are linear in (x, y, z): planes, tested on each block's sphere.
-    centre = torch.einsum("bij,kj->bki", R, blocks.centre) + t[:, None, :]  # [B, K, 3] camera frame
-    bx, by, bz = centre.unbind(-1)
-    r = blocks.radius[None, :]
-    keep = (bz + r > near) & (bz - r <= max_range)
-    if fov_clamp is not None and blocks.max_cutoff > 0:
-        lim_x = max(abs(-(fov_clamp - 1) / 2 * W - cx), abs((fov_clamp + 1) / 2 * W - cx)) / fx
-        lim_y = max(abs(-(fov_clamp - 1) / 2 * H - cy), abs((fov_clamp + 1) / 2 * H - cy)) / fy
-        root_cut = math.sqrt(blocks.max_cutoff)
-        a1 = root_cut * math.sqrt(max(dilation, 0.0))
-        for f, c, size, lim, coord in ((fx, cx, W, lim_x, bx), (fy, cy, H, lim_y, by)):
-            a0 = root_cut * scale * f * math.sqrt(1.0 + lim * lim)
-            # u + h_u >= 0:  f x + (c + a1) z + a0 >= 0;  u - h_u <= size:  -f x + (size - c + a1) z + a0 >= 0
-            for sign, offset in ((1.0, c + a1), (-1.0, size - c + a1)):
-                keep &= sign * f * coord + offset * bz + a0 + math.hypot(f, offset) * r >= 0
+    keep = visible_blocks(scale, w2c, intrinsics, blocks, near=near, max_range=max_range, dilation=dilation,
+                          fov_clamp=fov_clamp)
     pair_view, pair_block = keep.nonzero(as_tuple=True)
     counts = blocks.count.index_select(0, pair_block)
     rep = torch.repeat_interleave(counts)

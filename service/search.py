@@ -109,9 +109,10 @@ def expand(space: Any, beams: Sequence[BeamPath], checker: CollisionChecker | No
     children: list[tuple[int, str, Any]] = []
     starts, ends = [], []
     for rank, beam in enumerate(beams):
+        start = _position(space, beam.node)
         for action, state in space.neighbours(beam.node):
             children.append((rank, action, state))
-            starts.append(_position(space, beam.node))
+            starts.append(start)
             ends.append(_position(space, state))
     if checker is None or not children:
         free = [True] * len(children)

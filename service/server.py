@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import threading
+import time
 from typing import Optional
 
 import zenoh
@@ -16,6 +17,7 @@ from magician.schemas.keys import check_name
 
 from .device import resolve_device
 from .dispatch import Dispatcher
+from .render import warm_up_renderer
 
 log = logging.getLogger("magician.service")
 
@@ -75,6 +77,11 @@ def run_server(
     """Serve until ``stop`` is set; set ``ready`` once the liveliness token is declared. Returns 0."""
     stop = stop or threading.Event()
     dispatcher = Dispatcher(config.planner, resolve_device(config.device), config.max_sessions)
+    # Before the queryable exists: the first plan must not pay for compiling the renderer (about 15 s
+    # on a fresh install, longer than a client's default timeout; cached on disk afterwards).
+    t0 = time.perf_counter()
+    method = warm_up_renderer(dispatcher.device)
+    log.info("renderer %r ready in %.1f s", method, time.perf_counter() - t0)
     conf = zenoh_config(config)
     with zenoh.open(conf) as session:
         queryable = session.declare_queryable(queryable_key(config.planner), zenoh.handlers.FifoChannel(64))

@@ -55,6 +55,7 @@ class SurfaceMap:
         # Invariant: ``_keys`` is sorted; within one voxel points keep their insertion order.
         self._points = torch.empty((0, 3), dtype=torch.float32, device=self.device)
         self._keys = torch.empty((0,), dtype=torch.int64, device=self.device)
+        self._thinned: dict[float, torch.Tensor] = {}
 
     @property
     def points(self) -> torch.Tensor:
@@ -114,7 +115,25 @@ class SurfaceMap:
         merge = torch.sort(all_keys, stable=True).indices
         all_points = torch.cat([self._points, points[accepted]])
         self._keys, self._points = all_keys[merge], all_points[merge]
+        self._thinned = {}
         return int(accepted.numel())
+
+    def thinned(self, voxel: float) -> torch.Tensor:
+        """The first stored point of each cubic cell of ``voxel`` metres, [K, 3], in map order.
+        Cached until the map changes: every plan asks for it, and only observe changes it."""
+        voxel = float(voxel)
+        if voxel not in self._thinned:
+            points = self._points
+            if len(points):
+                cell = torch.floor((points - points.min(0).values) / voxel).long()
+                dims = cell.max(0).values + 1
+                key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+                _, inverse = torch.unique(key, return_inverse=True)
+                first = torch.full((int(inverse.max()) + 1,), len(key), dtype=torch.long, device=key.device)
+                first = first.scatter_reduce(0, inverse, torch.arange(len(key), device=key.device), reduce="amin")
+                points = points[torch.sort(first).values]
+            self._thinned = {voxel: points}  # one voxel size per session: keep only the latest
+        return self._thinned[voxel]
 
     def _match_stored(self, points: torch.Tensor, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """For each new point: how many points its voxel already holds, and whether one equals it."""

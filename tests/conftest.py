@@ -31,6 +31,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_renderer() -> None:
+    """Compile (or load) the numba renderer once, before any daemon starts: a fresh clone has no
+    kernel cache yet, and daemons compiling at the same time would each take ~15 s to get ready."""
+    import torch
+
+    from magician.service.render import warm_up_renderer
+
+    warm_up_renderer(torch.device("cpu"))
+
+
 @dataclass
 class Daemon:
     endpoint: str

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import pytest
@@ -10,7 +11,8 @@ import torch
 
 from magician.schemas import Intrinsics
 from magician.schemas.geometry import pose_from_angles
-from magician.service.render import METHODS, render_batch
+from magician.service import render_compiled
+from magician.service.render import METHODS, gaussian_blocks, render_batch, resolve_method
 
 from reference_renderer import reference_render
 
@@ -249,15 +251,58 @@ def test_batch_equals_views_one_at_a_time(method):
         assert set(as_dict(other.seen_view, other.seen_gaussian)) == seen
 
 
-def test_methods_agree_on_a_larger_scene():
+@pytest.mark.parametrize("other", ("tiles", "compiled"))
+def test_methods_agree_on_a_larger_scene(other):
     means, opacities, c2w, novelty = random_scene(9, n=2000)
     kwargs = dict(novelty=novelty, pixel_weight=weight)
     a = render_batch(means, opacities, 0.1, c2w, INTRINSICS, method="front_to_back", **kwargs)
-    b = render_batch(means, opacities, 0.1, c2w, INTRINSICS, method="tiles", **kwargs)
+    b = render_batch(means, opacities, 0.1, c2w, INTRINSICS, method=other, **kwargs)
     for name in ("depth", "alpha", "novelty"):
         torch.testing.assert_close(getattr(a, name), getattr(b, name), rtol=0, atol=1e-5)
+    assert torch.equal(a.contrib_view, b.contrib_view) and torch.equal(a.seen_view, b.seen_view)
     assert torch.equal(a.contrib_gaussian, b.contrib_gaussian) and torch.equal(a.seen_gaussian, b.seen_gaussian)
     torch.testing.assert_close(a.contrib_value, b.contrib_value, rtol=1e-5, atol=1e-7)
+
+
+def test_auto_is_the_compiled_renderer_on_a_cpu_with_numba():
+    means, opacities, c2w, novelty = random_scene(11)
+    assert resolve_method(torch.device("cpu")) == "compiled"  # numba is a dependency of the service
+    auto = render_batch(means, opacities, SCALE, c2w, INTRINSICS, novelty=novelty)
+    compiled = render_batch(means, opacities, SCALE, c2w, INTRINSICS, novelty=novelty, method="compiled")
+    assert torch.equal(auto.depth, compiled.depth) and torch.equal(auto.contrib_value, compiled.contrib_value)
+
+
+def test_compiled_renderer_splits_views_to_bound_fragment_memory(monkeypatch):
+    """With a fragment budget below one view's worst case every view is composited on its own; the
+    result must not change."""
+    means, opacities, c2w, novelty = random_scene(12)
+    kwargs = dict(novelty=novelty, pixel_weight=weight, method="compiled")
+    whole = render_batch(means, opacities, SCALE, c2w, INTRINSICS, **kwargs)
+    monkeypatch.setattr(render_compiled, "FRAGMENT_BUDGET", 1)
+    split = render_batch(means, opacities, SCALE, c2w, INTRINSICS, **kwargs)
+    assert split.meta["rounds"] == len(c2w) > whole.meta["rounds"]
+    for name in ("depth", "alpha", "novelty", "contrib_view", "contrib_gaussian", "contrib_value", "seen_gaussian"):
+        assert torch.equal(getattr(whole, name), getattr(split, name)), name
+
+
+def test_compiled_renderer_is_safe_from_several_threads():
+    means, opacities, c2w, novelty = random_scene(13, n=600)
+    kwargs = dict(novelty=novelty, pixel_weight=weight, method="compiled")
+    expected = render_batch(means, opacities, SCALE, c2w, INTRINSICS, **kwargs)
+    with ThreadPoolExecutor(4) as pool:
+        outs = list(pool.map(lambda _: render_batch(means, opacities, SCALE, c2w, INTRINSICS, **kwargs), range(8)))
+    for out in outs:
+        assert torch.equal(out.depth, expected.depth) and torch.equal(out.contrib_value, expected.contrib_value)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_reused_blocks_give_the_same_render(method):
+    means, opacities, c2w, novelty = random_scene(14)
+    kwargs = dict(novelty=novelty, pixel_weight=weight, method=method)
+    fresh = render_batch(means, opacities, SCALE, c2w, INTRINSICS, **kwargs)
+    reused = render_batch(means, opacities, SCALE, c2w, INTRINSICS, blocks=gaussian_blocks(means, opacities, SCALE),
+                          **kwargs)
+    assert torch.equal(fresh.depth, reused.depth) and torch.equal(fresh.contrib_value, reused.contrib_value)
 
 
 def test_unknown_method_is_rejected():
