@@ -110,11 +110,19 @@ class SurfaceMap:
         if accepted.numel() == 0:
             return 0
 
-        # Merge: a stable sort keeps stored points before new ones within a voxel.
-        all_keys = torch.cat([self._keys, keys[accepted]])
-        merge = torch.sort(all_keys, stable=True).indices
-        all_points = torch.cat([self._points, points[accepted]])
-        self._keys, self._points = all_keys[merge], all_points[merge]
+        # Merge into the sorted map without sorting it again (it grows to millions of points): new
+        # points go after the stored ones of their voxel, in input order among themselves.
+        new_keys, by_key = torch.sort(keys[accepted], stable=True)
+        new_points = points[accepted][by_key]
+        n_old, n_new = len(self._keys), len(new_keys)
+        at = torch.searchsorted(self._keys, new_keys, right=True) + torch.arange(n_new, device=self.device)
+        old_slot = torch.ones(n_old + n_new, dtype=torch.bool, device=self.device)
+        old_slot[at] = False
+        merged_keys = torch.empty(n_old + n_new, dtype=self._keys.dtype, device=self.device)
+        merged_points = torch.empty((n_old + n_new, 3), dtype=self._points.dtype, device=self.device)
+        merged_keys[at], merged_points[at] = new_keys, new_points
+        merged_keys[old_slot], merged_points[old_slot] = self._keys, self._points
+        self._keys, self._points = merged_keys, merged_points
         self._thinned = {}
         return int(accepted.numel())
 
