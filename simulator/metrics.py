@@ -42,10 +42,15 @@ class CoverageTracker:
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         todo = np.flatnonzero(~self._covered)
         if len(pts) and len(todo):
+            # Only uncovered points within epsilon of the frame's bounding box can be reached (exact).
+            near = np.all((self.gt_points[todo] >= pts.min(0) - self.epsilon)
+                          & (self.gt_points[todo] <= pts.max(0) + self.epsilon), axis=1)
+            todo = todo[near]
+        if len(pts) and len(todo):
             tree = cKDTree(pts)
             # cKDTree's bound is strict (distance < r); nudging r up by one ulp makes the test <= epsilon.
             bound = np.nextafter(self.epsilon, np.inf)
-            dist, _ = tree.query(self.gt_points[todo], k=1, distance_upper_bound=bound)
+            dist, _ = tree.query(self.gt_points[todo], k=1, distance_upper_bound=bound, workers=-1)
             self._covered[todo[dist <= self.epsilon]] = True
         return self.coverage
 
