@@ -71,7 +71,7 @@ def grid_cameras(scene, tree, count: int, clearance: float, seed: int) -> np.nda
 
 
 def parse_variant(text: str) -> tuple[str, dict]:
-    """``tiles`` or ``front_to_back`` or ``front_to_back:chunk=256:growth=1.5``."""
+    """``tiles``, ``compiled`` or ``front_to_back`` or ``front_to_back:chunk=256:growth=1.5``."""
     name, *options = text.split(":")
     kwargs = {}
     for option in options:
@@ -83,7 +83,7 @@ def parse_variant(text: str) -> tuple[str, dict]:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default: %(default)s)")
-    parser.add_argument("--variants", nargs="+", default=["front_to_back", "tiles"])
+    parser.add_argument("--variants", nargs="+", default=["front_to_back", "tiles", "compiled"])
     parser.add_argument("--spacings", type=float, nargs="+", default=[1.0, 0.7], help="lattice spacing s, metres")
     parser.add_argument("--resolutions", nargs="+", default=["57x32", "114x64"], help="WxH, vertical fov 60 deg")
     parser.add_argument("--batches", type=int, nargs="+", default=[32, 100, 300])
