@@ -19,7 +19,8 @@ from magician.schemas import Beam, Intrinsics, PlanParams, PlanResult, PlanStats
 from .collision import CollisionChecker
 from .gain import ViewEffect, depth_threshold, depth_weight, split_view_effects
 from .gaussians import ImaginedGaussians, build_gaussians
-from .render import GaussianBlocks, gaussian_blocks, render_batch
+from .render import render_batch
+from .render_project import GaussianBlocks, gaussian_blocks
 from .search import beam_search
 from .trajectory import plan_result, snap_to_space, visited_keys
 

@@ -11,9 +11,9 @@ optional: without numba, or on CUDA, the tensor path runs.
 
 Per chunk of views, three kernels, each parallel over views:
 
-1. project: the Gaussians of every block that :func:`magician.service.render.visible_blocks` keeps
+1. project: the Gaussians of every block that :func:`magician.service.render_project.visible_blocks` keeps
    (torch, shared with the tensor path) are projected and culled exactly as
-   :func:`magician.service.render.project_gaussians` does, then sorted by (z as float32, index);
+   :func:`magician.service.render_project.project_gaussians` does, then sorted by (z as float32, index);
 2. composite: front to back, one pixel at a time, in float64 transmittance, keeping every blended
    fragment (the contributions need the final depth);
 3. resolve: after ``pixel_weight`` (torch) has turned the depth images into weights, the weighted
@@ -32,7 +32,8 @@ from torch import Tensor
 
 from magician.schemas import Intrinsics
 
-from .render import ALPHA_MAX, ALPHA_MIN, T_MEDIAN, GaussianBlocks, RenderOutput, visible_blocks
+from .render import ALPHA_MAX, ALPHA_MIN, T_MEDIAN, RenderOutput
+from .render_project import GaussianBlocks, visible_blocks
 
 try:  # optional: the planner runs without it (tensor path)
     import numba
@@ -140,8 +141,9 @@ def render_chunk(
     ccount, vcount = np.zeros(B, np.int64), np.zeros(B, np.int64)
     with _KERNEL_LOCK:
         for first, last, foff, fcount, frag_pix, frag_splat, frag_w, frag_seen in groups:
-            _resolve_views(first, last, means.shape[0], soff, scount, splat_g, foff, fcount, frag_pix, frag_splat, frag_w, frag_seen,
-                           weight_img, has_novelty, novelty_np, nov_img.reshape(B, H * W), contrib_g, contrib_v, seen_g, ccount, vcount)
+            _resolve_views(first, last, means.shape[0], soff, scount, splat_g, foff, fcount, frag_pix, frag_splat,
+                           frag_w, frag_seen, weight_img, has_novelty, novelty_np, nov_img.reshape(B, H * W),
+                           contrib_g, contrib_v, seen_g, ccount, vcount)
         c_idx = _compact(soff, ccount)
         s_idx = _compact(soff, vcount)
     views = np.arange(B, dtype=np.int64)

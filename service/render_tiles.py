@@ -10,7 +10,9 @@ import math
 
 import torch
 
-from .render import ALPHA_MAX, LOG_ALPHA_MIN, PAD, T_MEDIAN, T_STOP, Canvas, Fragments, Splats
+from .render import ALPHA_MAX, LOG_ALPHA_MIN, PAD, T_MEDIAN, T_STOP
+from .render_project import Splats
+from .render_tensor import Canvas, Fragments
 
 TILE = 4
 """Tile side, pixels (deps.md §2: 4 px tiles beat 8 and 16 on a CPU)."""

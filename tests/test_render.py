@@ -12,7 +12,8 @@ import torch
 from magician.schemas import Intrinsics
 from magician.schemas.geometry import pose_from_angles
 from magician.service import render_compiled
-from magician.service.render import METHODS, gaussian_blocks, render_batch, resolve_method
+from magician.service.render import METHODS, render_batch, resolve_method
+from magician.service.render_project import gaussian_blocks
 
 from reference_renderer import reference_render
 
