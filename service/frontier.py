@@ -81,15 +81,17 @@ def _bfs_plan(space: Any, root: Any, frontier: np.ndarray, checker: CollisionChe
               reach: float, visited: set, min_count: int) -> tuple[list, list[str]] | None | tuple[()]:
     """Breadth-first over action-space states (every move costs one step, rotations included) to
     the nearest unvisited state that sees at least ``min_count`` frontier points; of the states at
-    that depth, the one that sees the most (ties: BFS order, which follows the move order).
+    that depth, the one that sees the most (ties: BFS order, which follows the move order). If no
+    reachable state sees that many, the nearest of those that see the most (at least one).
 
-    Returns (states, actions) from ``root``; None if the robot can move but no state qualifies;
-    ``()`` if it cannot move at all."""
+    Returns (states, actions) from ``root``; None if the robot can move but no unvisited state in
+    reach sees any frontier point; ``()`` if it cannot move at all."""
     root_key = state_key(space, root)
     parents: dict[Hashable, tuple[Hashable, str, Any] | None] = {root_key: None}
     layer = [root]
     free_cache: dict[tuple, bool] = {}
     moved = False
+    best: tuple[int, Hashable] = (0, root_key)  # most frontier points seen by a fresh state so far
     while layer and len(parents) < MAX_BFS_STATES:
         children: list[tuple[Hashable, Any, str, Hashable, tuple]] = []
         for state in layer:
@@ -119,15 +121,25 @@ def _bfs_plan(space: Any, root: Any, frontier: np.ndarray, checker: CollisionChe
         counts[fresh] = count_in_view(frontier, np.stack([space.pose(s) for s, f in zip(layer, fresh) if f]),
                                       intrinsics, reach)
         if counts.max() >= min_count:
-            key = keys[int(np.argmax(counts))]
-            states, actions = [], []
-            while parents[key] is not None:
-                parent, action, state = parents[key]
-                states.append(state)
-                actions.append(action)
-                key = parent
-            return states[::-1], actions[::-1]
+            return _path(parents, keys[int(np.argmax(counts))])
+        if counts.max() > best[0]:
+            best = (int(counts.max()), keys[int(np.argmax(counts))])
+    if best[0] > 0:
+        # No pose sees min_count any more (late in an episode the frontier is scattered in small
+        # pieces): the nearest of those that see the most of it, rather than stopping early.
+        return _path(parents, best[1])
     return None if moved or _has_rotation(space) else ()
+
+
+def _path(parents: dict, key: Hashable) -> tuple[list, list[str]]:
+    """(states, actions) from the BFS root to ``key``."""
+    states, actions = [], []
+    while parents[key] is not None:
+        parent, action, state = parents[key]
+        states.append(state)
+        actions.append(action)
+        key = parent
+    return states[::-1], actions[::-1]
 
 
 def _cell(space: Any, state: Any) -> tuple:

@@ -20,7 +20,7 @@ from typing import Optional
 import numpy as np
 
 from magician.client import PlannerClient
-from magician.schemas import ActionSpace, PlannerOptions, PlanParams, PlanStatus, SessionSpec, depth_to_points, snap_to_space
+from magician.schemas import ActionSpace, PlannerOptions, PlanParams, SessionSpec, depth_to_points, snap_to_space
 
 from .metrics import CoverageTracker, auc, final_coverage
 from .novel_views import NovelViews
@@ -38,6 +38,7 @@ class EpisodeConfig:
     horizon: Optional[int] = None
     beam_width: Optional[int] = None
     execute_steps: Optional[int] = None
+    explored_fraction: Optional[float] = None  # the planner's "explored" threshold (default: its own)
     plan_timeout: float = 120.0
     observe_timeout: float = 30.0
     planning_scale: Optional[float] = None  # planning resolution relative to the sensor's (default 1/8)
@@ -83,6 +84,7 @@ def session_spec_for(scene: Scene, config: EpisodeConfig, sensor: DepthSensor) -
         beam_width=config.beam_width or defaults.beam_width,
         horizon=horizon,
         execute_steps=min(config.execute_steps or defaults.execute_steps, horizon),
+        explored_fraction=defaults.explored_fraction if config.explored_fraction is None else config.explored_fraction,
     )
     return SessionSpec(
         bounds=scene.spec.bounds,
@@ -144,8 +146,10 @@ def run_episode(
             plan = session.plan(timeout=config.plan_timeout)
             plan_times.append(time.perf_counter() - t0)
             statuses.append(plan.status.value)
-            if plan.status is not PlanStatus.OK or len(plan.actions) == 0:
-                # Nothing to execute: the robot holds still; the budget still runs out.
+            if len(plan.actions) == 0:
+                # Nothing to execute: the robot holds still; the budget still runs out. ("explored"
+                # with moves is advice that the robot may stop; the protocol spends the whole
+                # budget, so the episode goes on with the plan's moves.)
                 coverage.append(coverage[-1])
                 poses.append(pose)
                 actions.append(f"hold:{plan.status.value}")

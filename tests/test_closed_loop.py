@@ -57,6 +57,17 @@ def test_episode_coverage_grows_and_every_step_is_recorded(client, castle):
     assert len(result.plan_times_s) >= 1 and len(result.observe_times_s) == 1 + 8
 
 
+def test_an_explored_plan_with_moves_is_still_executed(client, castle):
+    """'explored' says the robot may stop; a benchmark episode spends its whole budget, so it goes on
+    with the plan's moves (with explored_fraction 1 nearly every plan after the first says so)."""
+    scene, gt = castle
+    result = run_episode(client, scene, gt, EpisodeConfig(steps=6, strategy="greedy", explored_fraction=1.0),
+                         progress=False)
+    assert "explored" in result.plan_statuses
+    explored_moves = [a for a, s in zip(result.actions, result.plan_statuses) if s == "explored"]
+    assert explored_moves and not any(a.startswith("hold:") for a in explored_moves)
+
+
 @pytest.mark.parametrize("strategy", ["random", "magician"])
 def test_same_seed_gives_the_same_trajectory(client, castle, strategy):
     scene, gt = castle

@@ -157,6 +157,19 @@ def test_frontier_heads_for_never_seen_space(world):
     assert all(np.allclose(p[3], [0, 0, 0, 1]) for p in plan.poses)
 
 
+def test_frontier_goes_to_the_pose_that_sees_most_when_none_sees_enough(world, monkeypatch):
+    """Late in an episode no pose sees MIN_FRONTIER_FRACTION of a scattered frontier; the strategy
+    must still head for the frontier, not report 'explored' while some of it is in reach."""
+    from magician.service import frontier
+
+    monkeypatch.setattr(frontier, "MIN_FRONTIER_FRACTION", 2.0)  # twice the frontier: no pose can see that much
+    state = session(world, "frontier", horizon=20)
+    observe(state, world, start_poses(world, 1))
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.OK, plan.reason
+    assert 1 <= len(plan.actions) <= 20
+
+
 def test_random_walk_is_seeded_and_avoids_the_mapped_surface(world):
     plans = []
     for seed in (1, 1, 2):
