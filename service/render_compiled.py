@@ -32,8 +32,8 @@ from torch import Tensor
 
 from magician.schemas import Intrinsics
 
-from .render import ALPHA_MAX, ALPHA_MIN, T_MEDIAN, RenderOutput
-from .render_project import GaussianBlocks, visible_blocks
+from .render import _INDEX_BITS, ALPHA_MAX, ALPHA_MIN, LOG_ALPHA_MIN, T_MEDIAN, RenderOutput
+from .render_project import GaussianBlocks, jacobian_clamp, visible_blocks
 
 try:  # optional: the planner runs without it (tensor path)
     import numba
@@ -53,8 +53,6 @@ so memory stays bounded however close a Gaussian comes to a camera."""
 # numba's default (workqueue) threading layer must not be entered from two threads at once, and the
 # daemon answers queries on several threads. Kernels take milliseconds, so one lock costs nothing.
 _KERNEL_LOCK = threading.Lock()
-_LOG_ALPHA_MIN = math.log(ALPHA_MIN)
-_INDEX_BITS = 23
 
 
 def render_chunk(
@@ -86,12 +84,7 @@ def render_chunk(
     candidates = keep.astype(np.int64) @ block_count  # [B] pairs reaching the exact projection
     soff = _offsets(candidates)
     P = int(soff[-1])
-    if fov_clamp is None:
-        clamp = np.array([-np.inf, np.inf, -np.inf, np.inf])
-    else:
-        fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
-        clamp = np.array([-((fov_clamp - 1) / 2 * W + cx) / fx, ((fov_clamp + 1) / 2 * W - cx) / fx,
-                          -((fov_clamp - 1) / 2 * H + cy) / fy, ((fov_clamp + 1) / 2 * H - cy) / fy])
+    clamp = np.array(jacobian_clamp(intrinsics, fov_clamp))
     camera = np.array([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy])
     splat_g = np.empty(P, np.int32)
     splat_z = np.empty(P, np.float32)
@@ -198,7 +191,7 @@ if AVAILABLE:
                     syy = s2_z2 * fy * fy * (1.0 + ty * ty) + dilation
                     sxy = s2_z2 * fx * fy * tx * ty
                     lo = log_opacity[slot]
-                    cutoff = 2.0 * (lo - _LOG_ALPHA_MIN)
+                    cutoff = 2.0 * (lo - LOG_ALPHA_MIN)
                     if cutoff <= 0.0:
                         continue
                     hu = math.sqrt(cutoff * sxx) + 1e-3
@@ -257,7 +250,7 @@ if AVAILABLE:
                             continue
                         dx = x + 0.5 - pu
                         e = lo - 0.5 * (a * dx * dx + 2.0 * bxy * dx * dy + c * dy * dy)
-                        if e < _LOG_ALPHA_MIN:
+                        if e < LOG_ALPHA_MIN:
                             continue
                         alpha = min(ALPHA_MAX, math.exp(e))
                         T_before = T[i]

@@ -88,6 +88,17 @@ class Splats:
     n_candidates: int
 
 
+def jacobian_clamp(intrinsics: Intrinsics, fov_clamp: Optional[float]) -> tuple[float, float, float, float]:
+    """(tx_min, tx_max, ty_min, ty_max): the image's angular extent widened ``fov_clamp`` times, where
+    the EWA Jacobian's x/z and y/z are clamped (infinite when ``fov_clamp`` is None)."""
+    if fov_clamp is None:
+        return -math.inf, math.inf, -math.inf, math.inf
+    fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
+    W, H = intrinsics.width, intrinsics.height
+    return (-((fov_clamp - 1) / 2 * W + cx) / fx, ((fov_clamp + 1) / 2 * W - cx) / fx,
+            -((fov_clamp - 1) / 2 * H + cy) / fy, ((fov_clamp + 1) / 2 * H - cy) / fy)
+
+
 def visible_blocks(
     scale: float,
     w2c: Tensor,
@@ -111,8 +122,8 @@ def visible_blocks(
     r = blocks.radius[None, :]
     keep = (bz + r > near) & (bz - r <= max_range)
     if fov_clamp is not None and blocks.max_cutoff > 0:
-        lim_x = max(abs(-(fov_clamp - 1) / 2 * W - cx), abs((fov_clamp + 1) / 2 * W - cx)) / fx
-        lim_y = max(abs(-(fov_clamp - 1) / 2 * H - cy), abs((fov_clamp + 1) / 2 * H - cy)) / fy
+        tx_min, tx_max, ty_min, ty_max = jacobian_clamp(intrinsics, fov_clamp)
+        lim_x, lim_y = max(abs(tx_min), abs(tx_max)), max(abs(ty_min), abs(ty_max))
         root_cut = math.sqrt(blocks.max_cutoff)
         a1 = root_cut * math.sqrt(max(dilation, 0.0))
         for f, c, size, lim, coord in ((fx, cx, W, lim_x, bx), (fy, cy, H, lim_y, by)):
@@ -167,8 +178,8 @@ def project_gaussians(
     u = fx * tx + cx
     v = fy * ty + cy
     if fov_clamp is not None:
-        tx = tx.clamp(-((fov_clamp - 1) / 2 * W + cx) / fx, ((fov_clamp + 1) / 2 * W - cx) / fx)
-        ty = ty.clamp(-((fov_clamp - 1) / 2 * H + cy) / fy, ((fov_clamp + 1) / 2 * H - cy) / fy)
+        tx_min, tx_max, ty_min, ty_max = jacobian_clamp(intrinsics, fov_clamp)
+        tx, ty = tx.clamp(tx_min, tx_max), ty.clamp(ty_min, ty_max)
     s2_z2 = (scale * scale) * inv_z * inv_z
     sxx = s2_z2 * (fx * fx) * (1.0 + tx * tx) + dilation
     syy = s2_z2 * (fy * fy) * (1.0 + ty * ty) + dilation
