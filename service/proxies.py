@@ -151,7 +151,9 @@ class ProxyPoints:
     - ``view_hist`` [P, 7, 14] bool: directions (point → camera) it was seen from while less than
       ``view_band`` behind the surface (see :func:`view_direction_bins`);
     - ``surface_distance`` [P] float32: metres to the nearest observed surface point so far,
-      ``+inf`` when none is within ``max_surface_distance``.
+      ``+inf`` when none is within ``max_surface_distance``;
+    - ``swept`` [P] bool: within the robot's body radius of where the camera has been
+      (:meth:`sweep`), hence free whatever the frames say.
 
     Derived: :attr:`carved`, :attr:`observed`.
     """
@@ -205,6 +207,7 @@ class ProxyPoints:
         self.ever_in_view = torch.zeros(p, dtype=torch.bool, device=dev)
         self.view_hist = torch.zeros((p, VIEW_ELEVATION_BINS, VIEW_AZIMUTH_BINS), dtype=torch.bool, device=dev)
         self.surface_distance = torch.full((p,), math.inf, dtype=torch.float32, device=dev)
+        self.swept = torch.zeros(p, dtype=torch.bool, device=dev)
 
     # Tolerances in metres.
     @property
@@ -225,9 +228,31 @@ class ProxyPoints:
 
     @property
     def carved(self) -> torch.Tensor:
-        """[P] bool: seen, and found in front of the surface in more than 5 % of its frames."""
+        """[P] bool: known free. Seen and found in front of the surface in more than 5 % of its
+        frames, or swept by the robot's body."""
         threshold = self.config.score_threshold * self.n_in_frustum.to(torch.float32)
-        return (self.n_in_frustum > 0) & (self.n_behind.to(torch.float32) < threshold)
+        return ((self.n_in_frustum > 0) & (self.n_behind.to(torch.float32) < threshold)) | self.swept
+
+    def sweep(self, start: np.ndarray, end: np.ndarray, radius: float) -> None:
+        """Mark free the points within ``radius`` metres of the segment ``start`` → ``end`` [3]
+        (world metres): space the robot's body has been in.
+
+        Carving alone never frees the space right around the camera: the frustum is narrow near its
+        apex and points beside or behind the camera are never in view. There the geometric prior
+        imagines matter (the shell of a surface a metre away) which engulfs the robot: every move
+        then passes through an occupied Gaussian and only rotations are left (statue start 3 of
+        the default suite turned on the spot for 95 steps).
+        """
+        if not radius > 0:
+            return
+        a = torch.as_tensor(np.asarray(start, dtype=np.float64), dtype=torch.float32, device=self.device)
+        b = torch.as_tensor(np.asarray(end, dtype=np.float64), dtype=torch.float32, device=self.device)
+        ab = b - a
+        length2 = float(ab @ ab)
+        relative = self.positions - a
+        t = (relative @ ab / length2).clamp(0.0, 1.0) if length2 > 0 else torch.zeros(len(self), device=self.device)
+        distance = torch.linalg.vector_norm(relative - t[:, None] * ab, dim=1)
+        self.swept |= distance < radius
 
     @property
     def observed(self) -> torch.Tensor:

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 
 from magician.schemas import (
+    DroneGridSpace,
     ErrorCode,
     ObserveReply,
     ObserveRequest,
@@ -109,11 +110,24 @@ class SessionState:
         # Commit: proxies.integrate and map.add are each all-or-nothing, the rest cannot fail.
         inside_t = torch.from_numpy(inside).to(self.device)
         self.proxies.integrate(depth, intrinsics, request.pose, self.spec.sensor_range, points_world=inside_t)
+        self.proxies.sweep(*self._body_path(request.pose), self.collision_radius)
         n_added = self.map.add(inside_t)
         self.camera_poses.append(np.array(request.pose, dtype=np.float64))
         self.last_seq = request.seq
         self._remember_seq(request.seq)
         return self._observe_reply(request.seq, integrated=True, n_valid=int(points.shape[0]), n_added=n_added)
+
+    def _body_path(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The segment the robot's body swept to reach ``pose``: from the last frame's camera centre
+        when the two are at most one move (x 1.5, for pose noise) apart, else just the new centre
+        (a client may stream frames that were not taken one move apart, and the path between is
+        unknown)."""
+        here = np.asarray(pose, dtype=np.float64)[:3, 3]
+        if self.current_pose is None:
+            return here, here
+        before = self.current_pose[:3, 3]
+        reach = 1.5 * max_move_length(self.spec.action_space)
+        return (before if np.linalg.norm(here - before) <= reach else here), here
 
     def _remember_seq(self, seq: int) -> None:
         self._recent_seqs.add(seq)
@@ -173,3 +187,10 @@ class SessionState:
             index = torch.linspace(0, len(points) - 1, max_points, device=points.device).round().long()
             points = points[index]
         return points.cpu().numpy()
+
+
+def max_move_length(space) -> float:
+    """The longest translation one action of ``space`` makes, metres."""
+    if isinstance(space, DroneGridSpace):
+        return float(np.max(space.step))
+    return float(space.step)

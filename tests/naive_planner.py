@@ -24,6 +24,7 @@ from magician.service.gaussians import build_gaussians
 from magician.service.pipeline import PLANNING_RENDER, obstacle_points
 from magician.service.proxies import ProxyPoints
 from magician.service.render import render_batch
+from magician.service.session_state import max_move_length
 from magician.service.search import state_key
 from magician.service.trajectory import snap_to_space
 
@@ -42,10 +43,16 @@ def replay_proxies(state, frames) -> ProxyPoints:
     spec = state.spec
     proxies = ProxyPoints.create(state.proxies.bounds, len(state.proxies), spec.seed, state.device)
     assert torch.equal(proxies.positions, state.proxies.positions)
+    reach = 1.5 * max_move_length(spec.action_space)
+    before = None
     for depth, pose in frames:
         points = depth_to_points(depth, spec.sensor_intrinsics, pose, spec.sensor_range)
         inside = torch.from_numpy(points[spec.bounds.contains(points)])
         proxies.integrate(depth, spec.sensor_intrinsics, pose, spec.sensor_range, points_world=inside)
+        here = pose[:3, 3]
+        joined = before is not None and np.linalg.norm(here - before) <= reach  # one move: the body swept between
+        proxies.sweep(before if joined else here, here, state.collision_radius)
+        before = here
     return proxies
 
 

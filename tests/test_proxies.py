@@ -53,7 +53,7 @@ def camera_view(proxies: ProxyPoints, T_wc: np.ndarray, margin: float = 0.02):
 
 
 def snapshot(proxies: ProxyPoints) -> dict[str, torch.Tensor]:
-    names = ("n_in_frustum", "n_behind", "ever_in_view", "view_hist", "surface_distance")
+    names = ("n_in_frustum", "n_behind", "ever_in_view", "view_hist", "surface_distance", "swept")
     return {name: getattr(proxies, name).clone() for name in names}
 
 
@@ -310,10 +310,25 @@ def test_a_frame_that_fails_leaves_the_state_as_it_was(wall_depth):
     assert_same_state(proxies, before)
 
 
+def test_sweep_frees_the_points_along_the_robots_path_and_nothing_else():
+    proxies = make_proxies()
+    a, b, radius = np.array([0.0, -3.0, 0.0]), np.array([4.0, 1.0, 1.0]), 1.2
+    proxies.sweep(a, b, radius)
+    p = proxies.positions.numpy().astype(np.float64)
+    t = np.clip((p - a) @ (b - a) / ((b - a) @ (b - a)), 0.0, 1.0)
+    d = np.linalg.norm(p - (a + t[:, None] * (b - a)), axis=1)
+    carved = proxies.carved.numpy()
+    assert carved[d < radius - 1e-3].all() and not carved[d > radius + 1e-3].any()
+    assert (d < radius - 1e-3).sum() > 100  # the capsule holds many points at this density
+    proxies.sweep(b, b, radius)  # a zero-length path is a ball
+    assert torch.equal(proxies.carved, torch.as_tensor((d < radius) | (np.linalg.norm(p - b, axis=1) < radius)))
+
+
 def test_reset_forgets_every_frame(wall_depth):
     proxies = make_proxies()
     positions = proxies.positions.clone()
     proxies.integrate(wall_depth, K, CAMERA, RANGE)
+    proxies.sweep(np.zeros(3), np.ones(3), 1.0)
     proxies.reset()
     assert_same_state(proxies, snapshot(make_proxies()))
     assert torch.equal(proxies.positions, positions)

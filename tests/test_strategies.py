@@ -214,3 +214,57 @@ def test_a_move_the_robot_did_not_make_is_not_planned_again(world, strategy):
     again = state.plan(state.spec.params)
     assert len(state.refused_segments) == 1
     assert not np.allclose(again.poses[0][:3, 3], refused) or again.actions[0][0] not in "xyz"
+
+
+def test_observe_sweeps_the_robots_path_as_free_space(world):
+    state = session(world, "magician")
+    space = state.spec.action_space
+    first = world[1].start_indices[0]
+    label, nxt = next((l, n) for l, n in space.neighbours(first) if l[0] in "xyz")
+    a, b = space.pose(first), space.pose(nxt)
+    observe(state, world, [a, b])
+    p = state.proxies.positions.numpy().astype(np.float64)
+    ta, tb = a[:3, 3], b[:3, 3]
+    t = np.clip((p - ta) @ (tb - ta) / ((tb - ta) @ (tb - ta)), 0.0, 1.0)
+    along = np.linalg.norm(p - (ta + t[:, None] * (tb - ta)), axis=1) < state.collision_radius - 1e-3
+    assert along.sum() > 0 and state.proxies.swept.numpy()[along].all()
+    # A frame far from the last one (a client streaming a dataset, not one move) frees a ball only.
+    far = b.copy()
+    far[:3, 3] = tb + 3.0 * np.max(space.step) * np.array([1.0, 0.0, 0.0])
+    before = state.proxies.swept.clone()
+    observe(state, world, [far])
+    midway = np.linalg.norm(p - (tb + far[:3, 3]) / 2, axis=1) < 0.5 * state.collision_radius
+    assert midway.any() and not (state.proxies.swept & ~before).numpy()[midway].any()
+    ball = np.linalg.norm(p - far[:3, 3], axis=1) < state.collision_radius - 1e-3
+    assert state.proxies.swept.numpy()[ball].all()
+
+
+def test_the_robot_is_not_boxed_in_by_the_shell_imagined_around_it():
+    """Regression (statue start 3 of the default suite): a metre from the statue, the shell imagined
+    behind the surface it had just seen closed around the camera and only rotations were left for
+    95 steps. The space the robot's body has been in is free, so a translation stays possible."""
+    from magician.service.pipeline import collision_checker
+    from magician.service.gaussians import build_gaussians
+    from magician.service.search import _position
+    from magician.simulator.episode import EpisodeConfig, execute_action, session_spec_for
+    from magician.simulator.scenes import load_scene
+    from magician.schemas import snap_to_space
+
+    scene = load_scene("statue")
+    sensor = DepthSensor(scene.mesh, max_range=scene.spec.sensor_range)
+    robot = scene.spec.make_robot(scene.mesh)
+    spec = session_spec_for(scene, EpisodeConfig(start=3), sensor)
+    state = SessionState("statue", spec, torch.device("cpu"))
+    space, pose = spec.action_space, scene.spec.start_pose(3)
+    for step in range(10):
+        state.integrate(ObserveRequest(seq=step, depth=sensor.render(pose), pose=pose))
+        checker = collision_checker(state, build_gaussians(state.proxies, state.occupancy.predict(state.proxies)))
+        here = snap_to_space(space, pose)
+        moves = [(l, n) for l, n in space.neighbours(here) if l[0] in "xyz"]
+        ends = np.array([_position(space, n) for _, n in moves])
+        free = checker.segments_free(np.repeat(_position(space, here)[None], len(ends), 0), ends)
+        assert free.any(), f"step {step}: every translation from {here} is blocked"
+        plan = state.plan(spec.params)
+        target = execute_action(space, pose, plan.actions[0])
+        if robot.try_move(pose, target):
+            pose = target
