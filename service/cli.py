@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
 
-import zenoh
+# One OpenMP thread for torch, set before torch is imported (OpenMP reads it once). The daemon's
+# torch work is element-wise over ~64k proxies, where thread barriers cost more than they save:
+# observe() took 141 ms with 2 threads and 66 ms with 1 on a 2-core machine (castle, in-process),
+# and over Zenoh a 100-step magician episode 58 s against 51 s. The renderer's numba kernels size
+# their own pool (NUMBA_NUM_THREADS, default all cores) and are unaffected. An explicit
+# OMP_NUM_THREADS in the environment wins.
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from .device import DEVICE_CHOICES, DeviceUnavailable
-from .server import ServiceConfig, run_server
+import zenoh  # noqa: E402
+
+from .device import DEVICE_CHOICES, DeviceUnavailable  # noqa: E402
+from .server import ServiceConfig, run_server  # noqa: E402
 
 _FIELDS = ServiceConfig.model_fields
 
@@ -27,7 +36,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="magician-service",
         description="MAGICIAN active-mapping planner served over Zenoh. Clients (magician.client) connect "
         "to one of the --listen endpoints and address this daemon by its --planner name.",
-        epilog="Logs go to stderr. Stop with SIGINT or SIGTERM (exit code 0).",
+        epilog="Logs go to stderr. Stop with SIGINT or SIGTERM (exit code 0). torch runs one OpenMP "
+        "thread unless OMP_NUM_THREADS says otherwise (faster for the planner's element-wise work); "
+        "the renderer's numba kernels use NUMBA_NUM_THREADS (default: all cores).",
     )
     parser.add_argument("--listen", action="append", metavar="ENDPOINT", help=_help("listen"))
     parser.add_argument("--connect", action="append", default=[], metavar="ENDPOINT", help=_help("connect"))

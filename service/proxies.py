@@ -26,6 +26,8 @@ from scipy.spatial import cKDTree
 
 from magician.schemas import Box, Intrinsics, depth_to_points
 
+from .surface_map import first_per_cell
+
 DEFAULT_PROXY_COUNT = 64_000
 """Proxy points of a session at density 1. The official code uses 800k uniform random points on a
 GPU; 64k keeps one frame's update at ~35 ms on a 2-core CPU (456x256 frame, ~40k points) while
@@ -85,11 +87,18 @@ class ProxyConfig:
     """No official counterpart. Distances to the surface are tracked up to 3 x the occupancy prior's
     thickness, where the geometric prior has fallen back to exactly 0.5; beyond it they stay +inf."""
 
+    surface_sample_factor: float = 0.125
+    """No official counterpart. Before the distance query a frame's surface points are thinned to
+    the first of each cube of this many spacings (0: every point, exact distances). An indoor frame
+    holds ~117k points millimetres apart, and the k-d tree query time grows with that density
+    (10 us a query, 50 ms a frame); thinned, the distances stay within sqrt(3) x 0.125 = 0.22
+    spacings of the exact ones (never shorter) and the query takes 8-11 ms."""
+
     def __post_init__(self) -> None:
         if not 0.0 < self.score_threshold <= 1.0:
             raise ValueError(f"score_threshold must be in (0, 1], got {self.score_threshold}")
         for name in ("carving_tolerance_factor", "view_band_factor", "observed_tolerance_factor",
-                     "max_surface_distance_factor"):
+                     "max_surface_distance_factor", "surface_sample_factor"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name} must be >= 0 (in proxy spacings), got {getattr(self, name)}")
 
@@ -151,7 +160,10 @@ class ProxyPoints:
     - ``view_hist`` [P, 7, 14] bool: directions (point → camera) it was seen from while less than
       ``view_band`` behind the surface (see :func:`view_direction_bins`);
     - ``surface_distance`` [P] float32: metres to the nearest observed surface point so far,
-      ``+inf`` when none is within ``max_surface_distance``;
+      ``+inf`` when none is within ``max_surface_distance``. Only uncarved points are updated:
+      nothing reads the distance of a carved (free) point, and skipping them halves the query on
+      outdoor scenes. A point that a later frame uncarves again keeps a distance that may be too
+      long until a frame with surface near it arrives;
     - ``swept`` [P] bool: within the robot's body radius of where the camera has been
       (:meth:`sweep`), hence free whatever the frames say.
 
@@ -230,8 +242,11 @@ class ProxyPoints:
     def carved(self) -> torch.Tensor:
         """[P] bool: known free. Seen and found in front of the surface in more than 5 % of its
         frames, or swept by the robot's body."""
-        threshold = self.config.score_threshold * self.n_in_frustum.to(torch.float32)
-        return ((self.n_in_frustum > 0) & (self.n_behind.to(torch.float32) < threshold)) | self.swept
+        return self._carved(self.n_in_frustum, self.n_behind) | self.swept
+
+    def _carved(self, n_in_frustum: torch.Tensor, n_behind: torch.Tensor) -> torch.Tensor:
+        threshold = self.config.score_threshold * n_in_frustum.to(torch.float32)
+        return (n_in_frustum > 0) & (n_behind.to(torch.float32) < threshold)
 
     def sweep(self, start: np.ndarray, end: np.ndarray, radius: float) -> None:
         """Mark free the points within ``radius`` metres of the segment ``start`` → ``end`` [3]
@@ -292,16 +307,19 @@ class ProxyPoints:
         if T.shape != (4, 4):
             raise ValueError(f"T_wc must be 4x4, got {list(T.shape)}")
         in_frustum, behind, vote_index, vote_bin = self._carve(depth_t.to(torch.float32), intrinsics, T, sensor_range)
+        n_in_frustum = self.n_in_frustum + in_frustum.to(torch.int32)
+        n_behind = self.n_behind + behind.to(torch.int32)
+        carved_after = self._carved(n_in_frustum, n_behind) | self.swept
 
         if points_world is None:
             depth_np = depth_t.detach().cpu().numpy().astype(np.float32, copy=False)
             points = depth_to_points(depth_np, intrinsics, T.cpu().numpy(), max_range=sensor_range)
             points_world = points[self.bounds.contains(points)]
-        new_distance, candidates = self._surface_distances(points_world)
+        new_distance, candidates = self._surface_distances(points_world, skip=carved_after)
 
         # Commit.
-        self.n_in_frustum += in_frustum.to(torch.int32)
-        self.n_behind += behind.to(torch.int32)
+        self.n_in_frustum = n_in_frustum
+        self.n_behind = n_behind
         self.ever_in_view |= in_frustum
         self.view_hist.view(len(self), -1)[vote_index, vote_bin] = True
         surface_changed = torch.zeros_like(in_frustum)
@@ -339,9 +357,10 @@ class ProxyPoints:
         vote_bin = view_direction_bins(-relative[vote_index])  # point → camera
         return in_frustum, behind, vote_index, vote_bin
 
-    def _surface_distances(self, points_world) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _surface_distances(self, points_world, skip: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Distances (capped at ``max_surface_distance``) from the proxies that may lie near the
-        frame's points to the nearest of them, and the indices of those proxies.
+        frame's points to the nearest of them (thinned, see ``surface_sample_factor``), and the
+        indices of those proxies; proxies flagged in ``skip`` [P] bool are left out.
 
         Candidates come from the lattice: the cells holding a point, dilated by as many cells as a
         proxy within ``max_surface_distance`` can be away (separable max-pooling on the dense
@@ -364,7 +383,12 @@ class ProxyPoints:
             kernel[axis] = 2 * int(reach[axis]) + 1
             padding = [k // 2 for k in kernel]
             grid = F.max_pool3d(grid, kernel_size=kernel, stride=1, padding=padding)
-        candidates = grid.reshape(-1).nonzero().squeeze(1)
+        near = grid.reshape(-1) > 0
+        if skip is not None:
+            near &= ~skip
+        candidates = near.nonzero().squeeze(1)
+        if self.config.surface_sample_factor > 0:
+            points = first_per_cell(points, self.config.surface_sample_factor * self.spacing)
         # Unbalanced, uncompacted, 32-point leaves: the fastest build + query measured for ~40k frame points.
         tree = cKDTree(points.cpu().numpy(), leafsize=32, balanced_tree=False, compact_nodes=False)
         queries = self.positions[candidates].cpu().numpy()

@@ -55,7 +55,7 @@ class SurfaceMap:
         # Invariant: ``_keys`` is sorted; within one voxel points keep their insertion order.
         self._points = torch.empty((0, 3), dtype=torch.float32, device=self.device)
         self._keys = torch.empty((0,), dtype=torch.int64, device=self.device)
-        self._thinned: dict[float, torch.Tensor] = {}
+        self._thinned: dict[float, tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = {}  # see thinned()
 
     @property
     def points(self) -> torch.Tensor:
@@ -93,9 +93,15 @@ class SurfaceMap:
             raise ValueError("points must be finite")
         if points.shape[0] == 0:
             return 0
-        points = _first_occurrences(points)
         keys = self.voxel_keys(points)
-        stored_in_voxel, is_stored = self._match_stored(points, keys)
+        # Points in full voxels go first (late in an episode most of a frame falls on mapped
+        # surface): the exact duplicate tests below then only see the points that may be added.
+        voxels = self._voxel_index()
+        open_voxel = self._stored_counts(voxels, keys) < self.max_points_per_voxel
+        points, keys = points[open_voxel], keys[open_voxel]
+        first = _first_occurrences(points)
+        points, keys = points[first], keys[first]
+        stored_in_voxel, is_stored = self._match_stored(points, keys, voxels)
         points, keys, stored_in_voxel = points[~is_stored], keys[~is_stored], stored_in_voxel[~is_stored]
 
         # Rank each new point within its voxel (in input order) and keep those that still fit.
@@ -123,33 +129,71 @@ class SurfaceMap:
         merged_keys[at], merged_points[at] = new_keys, new_points
         merged_keys[old_slot], merged_points[old_slot] = self._keys, self._points
         self._keys, self._points = merged_keys, merged_points
-        self._thinned = {}
+        self._update_thinned(new_keys, new_points)
         return int(accepted.numel())
 
     def thinned(self, voxel: float) -> torch.Tensor:
-        """The first stored point of each cubic cell of ``voxel`` metres, [K, 3], in map order.
-        Cached until the map changes: every plan asks for it, and only observe changes it."""
+        """One stored point per cubic cell of ``voxel`` metres (cells anchored at the map origin):
+        the cell's first point in map order, [K, 3], ordered by cell.
+
+        Every plan asks for it (the collision obstacles) and every observe changes the map; rebuilt
+        from scratch it cost 56 ms a plan on a million-point map, so ``add`` keeps it up to date
+        (one voxel size per session: only the latest one asked for is kept)."""
         voxel = float(voxel)
         if voxel not in self._thinned:
-            points = self._points
-            if len(points):
-                cell = torch.floor((points - points.min(0).values) / voxel).long()
-                dims = cell.max(0).values + 1
-                key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
-                _, inverse = torch.unique(key, return_inverse=True)
-                first = torch.full((int(inverse.max()) + 1,), len(key), dtype=torch.long, device=key.device)
-                first = first.scatter_reduce(0, inverse, torch.arange(len(key), device=key.device), reduce="amin")
-                points = points[torch.sort(first).values]
-            self._thinned = {voxel: points}  # one voxel size per session: keep only the latest
-        return self._thinned[voxel]
+            self._thinned = {voxel: self._thin_from_scratch(voxel)}
+        return self._thinned[voxel][2]
 
-    def _match_stored(self, points: torch.Tensor, keys: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _thin_keys(self, points: torch.Tensor, voxel: float) -> torch.Tensor:
+        cell = torch.floor((points.to(torch.float64) - self.origin) / voxel).to(torch.int64) + _OFFSET
+        return (cell[:, 0] << (2 * _BITS)) | (cell[:, 1] << _BITS) | cell[:, 2]
+
+    def _thin_from_scratch(self, voxel: float):
+        """(sorted cell keys, map voxel key of each cell's point, the points) of :meth:`thinned`."""
+        keys = self._thin_keys(self._points, voxel)
+        first = _first_per_key(keys)
+        order = torch.sort(keys[first]).indices
+        chosen = first[order]
+        return keys[chosen], self._keys[chosen], self._points[chosen]
+
+    def _update_thinned(self, new_keys: torch.Tensor, new_points: torch.Tensor) -> None:
+        """Fold points just merged into the map (``new_keys`` sorted, map order) into the cache."""
+        for voxel, (cells, cell_voxel, cell_points) in list(self._thinned.items()):
+            keys = self._thin_keys(new_points, voxel)
+            first = _first_per_key(keys)  # map order: the first new point of a cell has the smallest voxel key
+            keys, vkeys, points = keys[first], new_keys[first], new_points[first]
+            slot = torch.searchsorted(cells, keys).clamp(max=max(len(cells) - 1, 0))
+            known = (cells[slot] == keys) if len(cells) else torch.zeros_like(keys, dtype=torch.bool)
+            # A known cell changes hands only to a point of a voxel earlier in map order.
+            earlier = known & (vkeys < cell_voxel[slot] if len(cells) else known)
+            cell_voxel, cell_points = cell_voxel.clone(), cell_points.clone()
+            cell_voxel[slot[earlier]], cell_points[slot[earlier]] = vkeys[earlier], points[earlier]
+            fresh = ~known
+            cells = torch.cat([cells, keys[fresh]])
+            order = torch.sort(cells).indices
+            self._thinned[voxel] = (cells[order], torch.cat([cell_voxel, vkeys[fresh]])[order],
+                                    torch.cat([cell_points, points[fresh]])[order])
+
+    def _voxel_index(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(sorted voxel keys, points per voxel, index of each voxel's first point) of the map."""
+        voxel_keys, voxel_count = torch.unique_consecutive(self._keys, return_counts=True)
+        return voxel_keys, voxel_count, torch.cumsum(voxel_count, 0) - voxel_count
+
+    @staticmethod
+    def _stored_counts(voxels, keys: torch.Tensor) -> torch.Tensor:
+        """How many stored points the voxel of each key holds."""
+        voxel_keys, voxel_count, _ = voxels
+        if voxel_keys.numel() == 0:
+            return torch.zeros_like(keys)
+        slot = torch.searchsorted(voxel_keys, keys).clamp(max=voxel_keys.numel() - 1)
+        return torch.where(voxel_keys[slot] == keys, voxel_count[slot], 0)
+
+    def _match_stored(self, points: torch.Tensor, keys: torch.Tensor, voxels) -> tuple[torch.Tensor, torch.Tensor]:
         """For each new point: how many points its voxel already holds, and whether one equals it."""
-        if len(self) == 0:
+        if len(self) == 0 or len(points) == 0:
             zeros = torch.zeros_like(keys)
             return zeros, zeros.bool()
-        voxel_keys, voxel_count = torch.unique_consecutive(self._keys, return_counts=True)
-        voxel_start = torch.cumsum(voxel_count, 0) - voxel_count
+        voxel_keys, voxel_count, voxel_start = voxels
         slot = torch.searchsorted(voxel_keys, keys).clamp(max=voxel_keys.numel() - 1)
         found = voxel_keys[slot] == keys
         count = torch.where(found, voxel_count[slot], 0)
@@ -161,7 +205,7 @@ class SurfaceMap:
 
 
 def _first_occurrences(points: torch.Tensor) -> torch.Tensor:
-    """The rows of ``points`` without repeats, each kept at its first occurrence, in input order.
+    """Indices (ascending) of the rows of ``points`` without repeats, each at its first occurrence.
 
     Exact, on the float bits: two stable sorts (z, then the packed x/y bits) bring equal rows
     together with the first occurrence first; ``torch.unique(dim=0)`` does the same but is ~20x
@@ -174,4 +218,27 @@ def _first_occurrences(points: torch.Tensor) -> torch.Tensor:
     rows = bits[order]
     first = torch.ones(len(order), dtype=torch.bool, device=points.device)
     first[1:] = (rows[1:] != rows[:-1]).any(dim=1)
-    return points[torch.sort(order[first]).values]
+    return torch.sort(order[first]).values
+
+
+def first_per_cell(points: torch.Tensor, cell: float) -> torch.Tensor:
+    """The first of the [M, 3] ``points`` in each cube of ``cell`` metres, in input order."""
+    if len(points) == 0:
+        return points
+    index = torch.floor((points - points.min(0).values) / cell).long()
+    dims = index.max(0).values + 1
+    key = (index[:, 0] * dims[1] + index[:, 1]) * dims[2] + index[:, 2]
+    _, inverse = torch.unique(key, return_inverse=True)
+    first = torch.full((int(inverse.max()) + 1,), len(key), dtype=torch.long, device=points.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(len(key), device=points.device), reduce="amin")
+    return points[torch.sort(first).values]
+
+
+def _first_per_key(keys: torch.Tensor) -> torch.Tensor:
+    """Indices (ascending) of the first occurrence of each distinct value of ``keys`` [M]."""
+    if len(keys) == 0:
+        return torch.zeros(0, dtype=torch.long, device=keys.device)
+    _, inverse = torch.unique(keys, return_inverse=True)
+    first = torch.full((int(inverse.max()) + 1,), len(keys), dtype=torch.long, device=keys.device)
+    first = first.scatter_reduce(0, inverse, torch.arange(len(keys), device=keys.device), reduce="amin")
+    return torch.sort(first).values

@@ -676,9 +676,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="device of the daemon magician-bench starts (default: %(default)s)")
     parser.add_argument("--planner", default=None, help="planner name of the daemon (default: 'default' with --connect)")
     parser.add_argument("--daemon-threads", type=int, default=None, metavar="N",
-                        help="torch threads of the daemon magician-bench starts (OMP_NUM_THREADS; default: inherited). "
-                        "Use 1 on cores shared with other jobs: there 2 threads made plans 30x slower than 1 "
-                        "(on idle cores 2 are about 1.2x faster)")
+                        help="torch threads of the daemon magician-bench starts (OMP_NUM_THREADS; default: the "
+                        "environment's, else the daemon's own default of 1, which was 1.1x faster end to end than 2 "
+                        "on an idle 2-core machine and 30x faster on a busy one)")
     parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default: runs/bench/<suite>)")
     parser.add_argument("--no-novel-views", action="store_true", help="skip the novel-view evaluation")
     parser.add_argument("--report-only", action="store_true", help="rebuild the report from DIR/results.jsonl, run nothing")

@@ -254,30 +254,46 @@ def test_surface_distance_over_frames_equals_the_distance_to_all_points_at_once(
     sensor = DepthSensor(mesh, K, max_range=RANGE)
     poses = [pose_from_angles((-2.0, y, z), e, a) for y, z, e, a in
              [(0.0, 0.0, 0.0, 0.0), (4.0, 2.0, -0.2, -0.4), (-5.0, -3.0, 0.3, 0.5)]]
-    proxies = make_proxies(count=12_000)
+    proxies = ProxyPoints.create(BOUNDS, 12_000, 0, config=ProxyConfig(surface_sample_factor=0.0))  # exact
+    thinned = make_proxies(count=12_000)  # the default: each frame's points thinned before the query
     all_points = []
     for T in poses:
         depth = sensor.render(T)
         proxies.integrate(depth, K, T, RANGE)
+        thinned.integrate(depth, K, T, RANGE)
         points = depth_to_points(depth, K, T, max_range=RANGE)
         all_points.append(points[BOUNDS.contains(points)])
     reference, _ = cKDTree(np.concatenate(all_points)).query(
         proxies.positions.numpy(), distance_upper_bound=proxies.max_surface_distance)
+    # Only uncarved points are kept up to date (nothing reads a free point's distance); none of
+    # these points is carved and then uncarved again, so theirs are exact.
+    kept = ~proxies.carved.numpy()
     got = proxies.surface_distance.numpy()
-    assert np.isfinite(got).sum() > 1000
-    np.testing.assert_array_equal(np.isinf(got), np.isinf(reference))
-    finite = np.isfinite(got)
+    assert np.isfinite(got[kept]).sum() > 1000 and proxies.carved.numpy().sum() > 1000
+    np.testing.assert_array_equal(np.isinf(got[kept]), np.isinf(reference[kept]))
+    finite = kept & np.isfinite(got)
     np.testing.assert_allclose(got[finite], reference[finite], rtol=1e-6, atol=1e-6)
+    # Thinned: never shorter than the exact distance, at most sqrt(3) sample cells longer.
+    bound = math.sqrt(3.0) * thinned.config.surface_sample_factor * thinned.spacing
+    approx = thinned.surface_distance.numpy()
+    assert np.array_equal(thinned.carved.numpy(), proxies.carved.numpy())
+    both = finite & np.isfinite(approx)
+    assert (approx[both] >= reference[both] - 1e-5).all() and (approx[both] <= reference[both] + bound + 1e-5).all()
+    assert not np.isfinite(approx[kept & ~np.isfinite(reference)]).any()
+    lost = finite & ~np.isfinite(approx)
+    assert (reference[lost] > thinned.max_surface_distance - bound).all()  # lost only at the cap
 
 
 def test_a_coarse_lattice_smaller_than_the_search_reach_gets_exact_distances(wall_depth):
-    proxies = make_proxies(count=60)  # cells of ~4 m: the 4.5-spacing reach spans the whole lattice
+    # Cells of ~4 m: the 4.5-spacing reach spans the whole lattice. Exact distances (no thinning).
+    proxies = ProxyPoints.create(BOUNDS, 60, 0, config=ProxyConfig(surface_sample_factor=0.0))
     proxies.integrate(wall_depth, K, CAMERA, RANGE)
     points = depth_to_points(wall_depth, K, CAMERA, max_range=RANGE)
     reference, _ = cKDTree(points[BOUNDS.contains(points)]).query(
         proxies.positions.numpy(), distance_upper_bound=proxies.max_surface_distance)
-    assert np.isfinite(reference).sum() > 5
-    np.testing.assert_allclose(proxies.surface_distance.numpy(), reference, rtol=1e-6)
+    kept = ~proxies.carved.numpy()  # carved points are not updated
+    assert np.isfinite(reference[kept]).sum() > 5
+    np.testing.assert_allclose(proxies.surface_distance.numpy()[kept], reference[kept], rtol=1e-6)
 
 
 def test_given_points_and_tensor_depth_give_the_same_state_as_computed_ones(wall_depth):

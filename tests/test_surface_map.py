@@ -3,10 +3,12 @@ the same map as adding at once, and stored points are exactly the given ones."""
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
-from magician.service.surface_map import SurfaceMap
+from magician.service.surface_map import SurfaceMap, first_per_cell
 
 
 def _rows(points: torch.Tensor) -> set[tuple[float, ...]]:
@@ -95,3 +97,39 @@ def test_bad_points_are_refused_and_change_nothing():
     with pytest.raises(ValueError, match="voxels"):
         m.add(torch.tensor([[1e5, 0.0, 0.0]]))  # beyond the 2**20-voxel key range
     assert len(m) == 1
+
+
+def test_first_per_cell_keeps_the_first_point_of_each_cell_in_input_order():
+    points = torch.rand(5_000, 3, generator=torch.Generator().manual_seed(0)) * torch.tensor([4.0, 3.0, 2.0]) - 1.0
+    cell = 0.25
+    corner = points.min(0).values
+    seen, expected = set(), []
+    for i, p in enumerate(points.tolist()):
+        key = tuple(int(math.floor((p[k] - float(corner[k])) / cell)) for k in range(3))
+        if key not in seen:
+            seen.add(key)
+            expected.append(i)
+    thinned = first_per_cell(points, cell)
+    assert 100 < len(expected) < len(points)
+    assert torch.equal(thinned, points[expected])
+
+
+def test_thinned_map_kept_up_to_date_equals_the_first_point_per_cell_in_map_order():
+    generator = torch.Generator().manual_seed(1)
+    voxel, cell = 0.1, 0.35
+    incremental = SurfaceMap(voxel, 4, origin=(-1.0, -1.0, -1.0))
+    incremental.thinned(cell)  # asked for before any point: then kept up to date by every add
+    for _ in range(6):  # batches that overlap earlier cells, some with points of earlier voxels
+        incremental.add(torch.rand(800, 3, generator=generator) * 3.0 - 1.0)
+        got = incremental.thinned(cell)
+        corner = incremental.origin
+        seen, expected = {}, []
+        for p in incremental.points.tolist():  # map order
+            key = tuple(int(math.floor((p[k] - float(corner[k])) / cell)) for k in range(3))
+            if key not in seen:
+                seen[key] = p
+        expected = torch.tensor([seen[k] for k in sorted(seen)], dtype=torch.float32)
+        assert torch.equal(got, expected)
+    fresh = SurfaceMap(voxel, 4, origin=(-1.0, -1.0, -1.0))
+    fresh.add(incremental.points)
+    assert torch.equal(fresh.thinned(cell), incremental.thinned(cell))
