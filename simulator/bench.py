@@ -24,205 +24,38 @@ import argparse
 import dataclasses
 import json
 import os
-import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from magician.schemas import PlannerOptions, PlanParams
-from magician.schemas.messages import PLANNING_SCALE
-
 from . import report
-
-OUTDOOR_SCENES = ("castle", "fortress", "cathedral", "bridge", "lattice_tower", "amphitheatre", "statue")
-INDOOR_SCENES = ("indoor_simple", "indoor_normal", "indoor_hard", "indoor_insane")
-STRATEGIES = ("magician", "greedy", "frontier", "random")
-RESULTS_FILE = "results.jsonl"
-
-
-class BenchError(RuntimeError):
-    """The bench cannot go on (its daemon does not start, a scene does not load); nothing is lost:
-    the runs written so far stay in ``results.jsonl``."""
-
-
-class BenchConfigError(ValueError):
-    """Bad arguments: unknown scene, strategy or sweep parameter, a value out of range."""
+from .bench_config import (
+    INDOOR_SCENES,
+    OUTDOOR_SCENES,
+    RESULTS_FILE,
+    STRATEGIES,
+    SUITES,
+    SWEEPS,
+    BenchConfigError,
+    BenchError,
+    PlannerSettings,
+    Run,
+    Suite,
+    parse_sweep,
+    plan_runs,
+)
+from .bench_daemon import PlannerConnection
+from .report_rows import KINDS, STRATEGY_ORDER, load_results, successful
 
 
 class Terminated(KeyboardInterrupt):
     """SIGTERM, turned into the same clean stop as Ctrl-C: a plain SIGTERM would end the bench
     without stopping the daemon it started."""
-
-
-# ---------------------------------------------------------------- configuration
-
-_PLAN = PlanParams()
-
-
-@dataclass(frozen=True)
-class PlannerSettings:
-    """The planner knobs a run fixes, always resolved to numbers (the planner's defaults where not
-    given), so that a run keyed with a default and one keyed with the same value spelt out are the
-    same run."""
-
-    horizon: int = _PLAN.horizon
-    beam_width: int = _PLAN.beam_width
-    execute_steps: int = _PLAN.execute_steps
-    planning_scale: float = PLANNING_SCALE
-    proxy_density: float = PlannerOptions().proxy_density
-
-    def __post_init__(self) -> None:
-        # Validated once, here, with the wire contract's own limits.
-        from pydantic import ValidationError
-
-        try:
-            PlanParams(horizon=self.horizon, beam_width=self.beam_width, execute_steps=self.execute_steps)
-            PlannerOptions(proxy_density=self.proxy_density)
-        except ValidationError as exc:
-            raise BenchConfigError(f"invalid planner settings {self.as_dict()}: {exc.errors()[0]['msg']}") from None
-        if not 0.0 < self.planning_scale <= 1.0:
-            raise BenchConfigError(f"planning_scale must be in (0, 1], got {self.planning_scale}")
-
-    def replace(self, **changes) -> "PlannerSettings":
-        return dataclasses.replace(self, **changes)
-
-    def as_dict(self) -> dict:
-        return {
-            "horizon": int(self.horizon), "beam_width": int(self.beam_width), "execute_steps": int(self.execute_steps),
-            "planning_scale": float(self.planning_scale), "proxy_density": float(self.proxy_density),
-        }
-
-
-@dataclass(frozen=True)
-class SweepParameter:
-    """A planner setting ``--sweep NAME=V1,V2`` may vary, and the strategies it means something
-    for (greedy is N_b = N_d = 1 by definition; frontier and random have no gain to tune)."""
-
-    name: str
-    type: type
-    strategies: tuple[str, ...]
-    help: str
-
-
-SWEEPS = {
-    p.name: p
-    for p in (
-        SweepParameter("horizon", int, ("magician",), "look-ahead N_d (supplementary Table 8: 10,15,20,25,30,50)"),
-        SweepParameter("proxy_density", float, ("magician", "greedy"),
-                       "proxy points relative to the planner's default (Table 9: 0.5,1,2,4)"),
-        SweepParameter("beam_width", int, ("magician",), "beam width N_b (paper Fig. 7: 1..10)"),
-        SweepParameter("planning_scale", float, ("magician", "greedy"),
-                       "planning render resolution relative to the sensor's (default 0.125)"),
-        SweepParameter("execute_steps", int, ("magician",), "moves executed per plan N_f (paper Fig. 8)"),
-    )
-}
-
-
-@dataclass(frozen=True)
-class Suite:
-    """A named set of runs: scenes x strategies x the first ``starts`` start poses, ``steps`` moves
-    each, at ``planner`` settings; novel views are ``novel_views`` rounds of ``novel_candidates``
-    random poses (supplementary B.1 uses 15 x 100)."""
-
-    name: str
-    description: str
-    scenes: tuple[str, ...]
-    strategies: tuple[str, ...] = STRATEGIES
-    starts: int = 5
-    steps: int = 100
-    planner: PlannerSettings = field(default_factory=PlannerSettings)
-    novel_views: int = 15
-    novel_candidates: int = 100
-
-
-SUITES = {
-    "default": Suite(
-        name="default",
-        description="the paper's protocol: 6 outdoor scenes (castle, cathedral, bridge, lattice_tower, "
-        "amphitheatre, statue) and 3 indoor floors (simple, normal, hard; planar robot), 5 starts, 100 steps, "
-        "all four strategies at the planner's defaults (N_b = N_d = 10, N_f = 1), 15 x 100 novel views",
-        scenes=("castle", "cathedral", "bridge", "lattice_tower", "amphitheatre", "statue",
-                "indoor_simple", "indoor_normal", "indoor_hard"),
-    ),
-    "quick": Suite(
-        name="quick",
-        description="a smoke test of the whole pipeline (CI runs it): statue and indoor_simple, 1 start, 8 steps, "
-        "all four strategies at the planner's defaults; only the novel views are lightened (5 rounds of 20 "
-        "candidates instead of 15 x 100: on the indoor floor the full selection alone takes a minute)",
-        scenes=("statue", "indoor_simple"),
-        starts=1,
-        steps=8,
-        novel_views=5,
-        novel_candidates=20,
-    ),
-}
-
-
-@dataclass(frozen=True)
-class Run:
-    """One episode of the bench. ``sweep`` labels a run a sweep asked for (``(name, value)``); it
-    does not enter the key: a sweep value equal to the base setting *is* the base run."""
-
-    scene: str
-    strategy: str
-    start: int
-    steps: int
-    seed: int
-    settings: PlannerSettings
-    sweep: tuple[tuple[str, float], ...] = ()
-
-    def key(self, scene) -> str:
-        """The key of this run on ``scene`` (its loaded :class:`~magician.simulator.scenes.Scene`)."""
-        return run_key(scene.name, scene.hash, self.strategy, self.start, self.steps, self.seed, self.settings.as_dict())
-
-    def label(self) -> str:
-        swept = "".join(f" {name}={value:g}" for name, value in self.sweep)
-        return f"{self.scene}/{self.strategy}/start{self.start}{swept}"
-
-
-def run_key(scene: str, scene_hash: str, strategy: str, start: int, steps: int, seed: int, settings: dict) -> str:
-    """The identity of a run's result, as a canonical JSON string (stored in each row)."""
-    return json.dumps([scene, scene_hash, strategy, int(start), int(steps), int(seed),
-                       {k: settings[k] for k in sorted(settings)}], separators=(",", ":"))
-
-
-def parse_sweep(text: str) -> tuple[str, list]:
-    """``NAME=V1,V2,...`` -> (name, typed values), e.g. ``horizon=10,15,20``."""
-    name, sep, values = text.partition("=")
-    name = name.strip().replace("-", "_")
-    if not sep or not values.strip():
-        raise BenchConfigError(f"--sweep wants NAME=V1,V2,... (e.g. horizon=10,15,20), got {text!r}")
-    if name not in SWEEPS:
-        raise BenchConfigError(f"cannot sweep {name!r}: choose one of {', '.join(SWEEPS)}")
-    kind = SWEEPS[name].type
-    try:
-        parsed = [kind(v) for v in values.split(",") if v.strip()]
-    except ValueError:
-        raise BenchConfigError(f"--sweep {name}: values must be {kind.__name__}s, got {values!r}") from None
-    return name, list(dict.fromkeys(parsed))
-
-
-def plan_runs(suite: Suite, seed: int, sweeps: dict[str, list]) -> list[Run]:
-    """Every run of the suite: the base grid first, start-major (each pass over the starts fills
-    every scene's row of the table, and the first pass gives a wall-time estimate across scenes),
-    then each sweep's extra runs, deduplicated by settings."""
-    grid = [(start, scene, strategy) for start in range(suite.starts) for scene in suite.scenes for strategy in suite.strategies]
-    runs = [Run(scene, strategy, start, suite.steps, seed, suite.planner) for start, scene, strategy in grid]
-    seen = {(r.scene, r.strategy, r.start, r.settings) for r in runs}
-    for name, values in sweeps.items():
-        for value in values:
-            settings = suite.planner.replace(**{name: value})
-            for start, scene, strategy in grid:
-                if strategy not in SWEEPS[name].strategies or (scene, strategy, start, settings) in seen:
-                    continue
-                seen.add((scene, strategy, start, settings))
-                runs.append(Run(scene, strategy, start, suite.steps, seed, settings, sweep=((name, value),)))
-    return runs
 
 
 # ---------------------------------------------------------------- scenes, ground truth, novel views
@@ -231,7 +64,7 @@ def plan_runs(suite: Suite, seed: int, sweeps: dict[str, list]) -> list[Run]:
 def scene_kind(scene) -> str:
     """``indoor`` for the indoor floors and any planar-robot spec, else ``outdoor``."""
     kind = scene.mesh.metadata.get("kind")
-    if kind in report.KINDS:
+    if kind in KINDS:
         return kind
     return "indoor" if scene.spec.robot == "planar" else "outdoor"
 
@@ -310,99 +143,6 @@ def cached_novel_views(scene, gt: np.ndarray, folder: Path, seed: int, n_views: 
     return views
 
 
-# ---------------------------------------------------------------- daemon
-
-
-class PlannerConnection:
-    """The daemon the runs talk to: ``connect`` (an endpoint someone else runs), or, without it, a
-    ``magician-service`` child on a free loopback port, started on first use and restarted if it
-    died during a run (that run is recorded as failed; the next one gets a fresh daemon)."""
-
-    def __init__(self, connect: Optional[str], planner: Optional[str], device: str, log_dir: Path,
-                 threads: Optional[int] = None, ready_timeout: float = 60.0):
-        self.connect, self.device, self.log_dir, self.ready_timeout = connect, device, log_dir, ready_timeout
-        self.threads = threads
-        self.planner = planner or ("default" if connect else f"bench-{os.getpid()}")
-        self.process: Optional[subprocess.Popen] = None
-        self._client = None
-        self.starts = 0
-        self.health = None
-
-    @property
-    def owns_daemon(self) -> bool:
-        return self.connect is None
-
-    def client(self):
-        """A ready client; starts (or restarts) our own daemon first when needed."""
-        from magician.client import PlannerClient, PlannerUnavailable
-
-        if self.owns_daemon and self.process is not None and self.process.poll() is not None:
-            self._drop_client()  # the daemon died: its endpoint is gone
-        if self._client is not None:
-            return self._client
-        from .demo import free_loopback_port, start_daemon
-
-        endpoint, log = self.connect, None
-        if self.owns_daemon:
-            endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
-            self.log_dir.mkdir(parents=True, exist_ok=True)
-            log = self.log_dir / ("service.log" if self.starts == 0 else f"service.{self.starts}.log")
-            env = None
-            if self.threads is not None:
-                # torch's intra-op threads meet at a barrier after every parallel region: on cores
-                # shared with other work a descheduled thread stalls them all (plans 30x slower
-                # measured on a busy 2-core machine with 2 threads against 1).
-                env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
-            self.process = start_daemon(endpoint, self.planner, self.device, log, env=env)
-            self.starts += 1
-        client = PlannerClient(connect=endpoint, planner=self.planner)
-        deadline = time.monotonic() + self.ready_timeout
-        try:
-            while True:  # in steps, so that a daemon of ours that exits at once is reported at once
-                try:
-                    client.wait_until_ready(timeout=1.0)
-                    break
-                except PlannerUnavailable:
-                    if time.monotonic() > deadline or (self.owns_daemon and self.process.poll() is not None):
-                        raise
-            self.health = client.health(timeout=10.0)
-        except PlannerUnavailable:
-            client.close()
-            if not self.owns_daemon:
-                raise BenchError(f"no planner {self.planner!r} at {endpoint} within {self.ready_timeout:g} s: "
-                                 f"is magician-service --planner {self.planner} running there?") from None
-            from .demo import stop_daemon
-
-            died = self.process.poll() is not None
-            code = stop_daemon(self.process)
-            self.process = None
-            tail = "\n".join(log.read_text(errors="replace").splitlines()[-15:]) if log.exists() else ""
-            what = f"exited with code {code}" if died else f"was not ready within {self.ready_timeout:g} s (stopped)"
-            raise BenchError(f"no planner daemon: the magician-service that magician-bench started {what}; "
-                             f"the end of its log {log}:\n{tail}") from None
-        self._client = client
-        return client
-
-    def _drop_client(self) -> None:
-        if self._client is not None:
-            self._client.close()
-            self._client = None
-
-    def close(self) -> None:
-        from .demo import stop_daemon
-
-        self._drop_client()
-        if self.process is not None:
-            stop_daemon(self.process)
-            self.process = None
-
-    def __enter__(self) -> "PlannerConnection":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
 # ---------------------------------------------------------------- results
 
 
@@ -411,7 +151,7 @@ class ResultStore:
 
     def __init__(self, path: Path):
         self.path = path
-        self.rows = report.load_results(path)
+        self.rows = load_results(path)
 
     @property
     def done(self) -> set[str]:
@@ -520,7 +260,7 @@ class WallTimeEstimate:
 
     def rates_text(self) -> str:
         per_strategy = sorted(((k[0], v) for k, v in self._rates.items() if len(k) == 1),
-                              key=lambda kv: report.STRATEGY_ORDER.index(kv[0]) if kv[0] in report.STRATEGY_ORDER else 99)
+                              key=lambda kv: STRATEGY_ORDER.index(kv[0]) if kv[0] in STRATEGY_ORDER else 99)
         return ", ".join(f"{s} {np.mean(r):.2f} s/step" for s, r in per_strategy)
 
 
@@ -557,7 +297,7 @@ def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: Plan
     estimate = WallTimeEstimate(store.rows)
     names = {r.scene: scenes.scene(r.scene).name for r in runs}
     planned = {r.key(scenes.scene(r.scene)) for r in runs}
-    earlier_s = sum(r.get("end_to_end_s", 0.0) for r in report.successful(store.rows) if r["key"] in planned)
+    earlier_s = sum(r.get("end_to_end_s", 0.0) for r in successful(store.rows) if r["key"] in planned)
     announced: set[str] = set()
     report_s: list[float] = []
 
@@ -622,7 +362,7 @@ def rebuild_report(out_dir: Path) -> Path:
     the rows is not drawn)."""
     from .scenes import load_scene
 
-    rows = report.load_results(out_dir / RESULTS_FILE)
+    rows = load_results(out_dir / RESULTS_FILE)
     if not rows:
         raise BenchConfigError(f"no results in {out_dir / RESULTS_FILE}: nothing to report")
     cache: dict = {}

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from magician.simulator import report
-from magician.simulator.bench import (
+from magician.simulator import report, report_rows, report_tables
+from magician.simulator.bench_config import (
     SUITES,
     BenchConfigError,
     PlannerSettings,
@@ -44,7 +44,7 @@ def common(out: Path, cache: Path) -> list[str]:
 
 
 def rows_of(out: Path) -> list[dict]:
-    return report.load_results(out / "results.jsonl")
+    return report_rows.load_results(out / "results.jsonl")
 
 
 @pytest.fixture(scope="module")
@@ -295,21 +295,21 @@ HAND_MADE = [
 
 
 def test_cells_are_the_mean_and_population_std_over_starts():
-    stats = report.cell_stats(HAND_MADE, "auc")
+    stats = report_rows.cell_stats(HAND_MADE, "auc")
     assert stats[("a", "magician")].mean == pytest.approx(0.6, abs=1e-12)
     assert stats[("a", "magician")].std == pytest.approx(0.1, abs=1e-12)  # ddof = 0
-    assert stats[("a", "random")] == report.Stat(0.1, 0.0, 1)
+    assert stats[("a", "random")] == report_rows.Stat(0.1, 0.0, 1)
 
 
 def test_the_average_row_is_the_mean_of_scene_means_and_of_scene_stds():
-    stats = report.cell_stats(HAND_MADE, "auc")
-    avg = report.group_average(stats, ["a", "b"], "magician")
+    stats = report_rows.cell_stats(HAND_MADE, "auc")
+    avg = report_rows.group_average(stats, ["a", "b"], "magician")
     assert (avg.mean, avg.std, avg.n) == (pytest.approx(0.45, abs=1e-12), pytest.approx(0.1, abs=1e-12), 2)
-    assert report.group_average(stats, ["a", "b"], "random").n == 1  # random ran on one of the two scenes
+    assert report_rows.group_average(stats, ["a", "b"], "random").n == 1  # random ran on one of the two scenes
 
 
 def test_the_metric_table_groups_outdoor_and_indoor_with_average_rows():
-    table = report.metric_table(HAND_MADE, "auc")
+    table = report_tables.metric_table(HAND_MADE, "auc")
     lines = table.splitlines()
     assert lines[0] == "| Scene | magician | random |"
     assert "| a | 0.600 ± 0.100 | 0.100 ± 0.000 (n=1) |" in lines
@@ -320,7 +320,7 @@ def test_the_metric_table_groups_outdoor_and_indoor_with_average_rows():
 
 
 def test_the_std_table_averages_the_per_scene_stds_of_final_coverage():
-    table = report.std_table(HAND_MADE)
+    table = report_tables.std_table(HAND_MADE)
     assert "| a | 0.100 | 0.000 |" in table and "| b | 0.100 | – |" in table
     assert "| **Average** | 0.067 | 0.000 |" in table
 
@@ -330,7 +330,7 @@ def test_sweep_tables_use_the_base_runs_at_the_base_value():
     swept = {**base, "horizon": 20}
     rows = [_row("a", "outdoor", "magician", 0, 0.5, 0.9), _row("a", "outdoor", "magician", 1, 0.7, 0.7),
             {**_row("a", "outdoor", "magician", 0, 0.8, 1.0), "key": "h20", "settings": swept, "sweep": {"horizon": 20}}]
-    (title, table), = report.sweep_tables(rows)
+    (title, table), = report_tables.sweep_tables(rows)
     assert title.startswith("horizon")
     assert "| horizon | 10 | 20 |" in table
     assert "| magician AUC | 0.600 ± 0.100 | 0.800 ± 0.000 |" in table
@@ -339,10 +339,10 @@ def test_sweep_tables_use_the_base_runs_at_the_base_value():
 
 def test_a_failed_run_is_listed_not_averaged_and_a_later_success_supersedes_it():
     failed = {**_row("a", "outdoor", "magician", 0, 0.0, 0.0), "error": "PlannerTimeout: slow"}
-    assert report.failures(HAND_MADE + [failed]) == []  # key a/magician/0 finished
+    assert report_rows.failures(HAND_MADE + [failed]) == []  # key a/magician/0 finished
     lone = {**failed, "key": "other"}
-    assert report.failures(HAND_MADE + [lone]) == [lone]
-    assert report.cell_stats(report.successful(HAND_MADE + [lone]), "auc") == report.cell_stats(HAND_MADE, "auc")
+    assert report_rows.failures(HAND_MADE + [lone]) == [lone]
+    assert report_rows.cell_stats(report_rows.successful(HAND_MADE + [lone]), "auc") == report_rows.cell_stats(HAND_MADE, "auc")
 
 
 def test_a_torn_last_line_is_skipped_and_the_next_row_starts_a_fresh_line(tmp_path):
@@ -354,7 +354,7 @@ def test_a_torn_last_line_is_skipped_and_the_next_row_starts_a_fresh_line(tmp_pa
         store = ResultStore(path)
     store.append(HAND_MADE[1])
     with pytest.warns(UserWarning):
-        assert [r["key"] for r in report.load_results(path)] == [HAND_MADE[0]["key"], HAND_MADE[1]["key"]]
+        assert [r["key"] for r in report_rows.load_results(path)] == [HAND_MADE[0]["key"], HAND_MADE[1]["key"]]
 
 
 def test_the_report_of_hand_made_rows_links_every_figure_it_draws(tmp_path):

@@ -1,0 +1,129 @@
+"""Benchmark rows (one JSON object per run of ``results.jsonl``): loading, selecting, ordering, and
+the per-cell statistics the tables and figures share (see :mod:`magician.simulator.report`)."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+import numpy as np
+
+STRATEGY_ORDER = ("magician", "greedy", "frontier", "random")
+"""Column order of the tables (the DESIGN §7 strategies; other names follow alphabetically)."""
+
+KINDS = ("outdoor", "indoor")
+
+
+# ---------------------------------------------------------------- rows
+
+
+def load_results(path: str | Path) -> list[dict]:
+    """The rows of a ``results.jsonl``; a line that is not valid JSON (a run killed while writing)
+    is skipped with a warning rather than losing the whole file."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    rows = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError:
+            warnings.warn(f"{path}:{number}: skipping a line that is not valid JSON (an interrupted write?)")
+    return rows
+
+
+def successful(rows: Iterable[dict]) -> list[dict]:
+    """Rows of runs that finished, the last one per key (a re-run after a failure supersedes it)."""
+    latest: dict[str, dict] = {}
+    for row in rows:
+        if not row.get("error"):
+            latest[row["key"]] = row
+    return list(latest.values())
+
+
+def failures(rows: Iterable[dict]) -> list[dict]:
+    """Failed runs whose key has no successful row (yet)."""
+    rows = list(rows)
+    done = {r["key"] for r in rows if not r.get("error")}
+    return [r for r in rows if r.get("error") and r["key"] not in done]
+
+
+def configuration_of(row: dict) -> str:
+    """What makes rows comparable in one main table: steps, seed and planner settings."""
+    return json.dumps({"steps": row["steps"], "seed": row["seed"], "settings": row["settings"]}, sort_keys=True)
+
+
+def main_groups(rows: Iterable[dict]) -> list[list[dict]]:
+    """Successful rows without a sweep label, split by configuration, largest first."""
+    groups: dict[str, list[dict]] = defaultdict(list)
+    for row in successful(rows):
+        if not row.get("sweep"):
+            groups[configuration_of(row)].append(row)
+    return sorted(groups.values(), key=len, reverse=True)
+
+
+def ordered_strategies(rows: Iterable[dict]) -> list[str]:
+    names = {r["strategy"] for r in rows}
+    return [s for s in STRATEGY_ORDER if s in names] + sorted(names - set(STRATEGY_ORDER))
+
+
+def ordered_scenes(rows: Iterable[dict], kind: str) -> list[str]:
+    """Scenes of one kind in first-seen order (the order the suite lists them)."""
+    seen: dict[str, None] = {}
+    for row in rows:
+        if row.get("kind", "outdoor") == kind:
+            seen.setdefault(row["scene"], None)
+    return list(seen)
+
+
+# ---------------------------------------------------------------- statistics
+
+
+@dataclass(frozen=True)
+class Stat:
+    """``mean ± std`` of ``n`` values (or, for an Average row, over ``n`` scenes)."""
+
+    mean: float
+    std: float
+    n: int
+
+    def format(self, digits: int = 3) -> str:
+        return f"{self.mean:.{digits}f} ± {self.std:.{digits}f}"
+
+
+def metric_value(row: dict, metric: str) -> Optional[float]:
+    """A run's scalar ``metric``: a row field, or ``novel_view_coverage`` from ``extra`` too."""
+    value = row.get(metric)
+    if value is None:
+        value = row.get("extra", {}).get(metric)
+    return None if value is None else float(value)
+
+
+def cell_stats(rows: Iterable[dict], metric: str) -> dict[tuple[str, str], Stat]:
+    """Per (scene, strategy): mean and population std of ``metric`` over the starts."""
+    values: dict[tuple[str, str], list[float]] = defaultdict(list)
+    for row in rows:
+        value = metric_value(row, metric)
+        if value is not None:
+            values[(row["scene"], row["strategy"])].append(value)
+    return {key: Stat(float(np.mean(v)), float(np.std(v)), len(v)) for key, v in values.items()}
+
+
+def group_average(stats: dict[tuple[str, str], Stat], scenes: Sequence[str], strategy: str) -> Optional[Stat]:
+    """The Average row's cell: mean of the per-scene means ± mean of the per-scene stds, over the
+    ``scenes`` this strategy has results for (``n`` = how many)."""
+    cells = [stats[(scene, strategy)] for scene in scenes if (scene, strategy) in stats]
+    if not cells:
+        return None
+    return Stat(float(np.mean([c.mean for c in cells])), float(np.mean([c.std for c in cells])), len(cells))
+
+
+def std_of_final_coverage(rows: Iterable[dict]) -> dict[tuple[str, str], float]:
+    """Supplementary Fig. 9: per (scene, strategy), the std of the final coverage over starts."""
+    return {key: stat.std for key, stat in cell_stats(rows, "final_coverage").items()}
