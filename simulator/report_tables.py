@@ -114,7 +114,9 @@ def sweep_tables(rows: Sequence[dict]) -> list[tuple[str, str]]:
     one number per value, over all scenes).
 
     The runs of a value are found by their settings (the base settings with that one parameter
-    changed), so the base run serves as the sweep's point at the base value."""
+    changed), so the base run serves as the sweep's point at the base value. Every value is taken
+    over the same runs: the (strategy, scene, start) that the sweep ran, so that a sweep over some
+    scenes of a suite is not compared with the base value over all of them."""
     done = successful(rows)
     sweeps: dict[tuple[str, str], set] = defaultdict(set)  # (configuration of the base, parameter) -> values
     bases: dict[str, dict] = {}
@@ -128,11 +130,15 @@ def sweep_tables(rows: Sequence[dict]) -> list[tuple[str, str]]:
     for (config, name), values in sorted(sweeps.items(), key=lambda kv: kv[0][1]):
         base = bases[config]
         values = sorted(values)
+        covered = {(r["strategy"], r["scene"], r["start"]) for r in done
+                   if (r.get("sweep") or {}).get(name) is not None
+                   and configuration_of({**r, "settings": r["base_settings"]}) == config}
         per_value = {}
         for value in values:
             settings = {**base["settings"], name: value}
             want = configuration_of({**base, "settings": settings})
-            per_value[value] = [r for r in done if configuration_of(r) == want]
+            per_value[value] = [r for r in done if configuration_of(r) == want
+                                and (r["strategy"], r["scene"], r["start"]) in covered]
         swept_strategies = sorted({r["strategy"] for r in done if (r.get("sweep") or {}).get(name) is not None},
                                   key=lambda s: STRATEGY_ORDER.index(s) if s in STRATEGY_ORDER else 99)
         body = []

@@ -325,16 +325,18 @@ def test_the_std_table_averages_the_per_scene_stds_of_final_coverage():
     assert "| **Average** | 0.067 | 0.000 |" in table
 
 
-def test_sweep_tables_use_the_base_runs_at_the_base_value():
+def test_sweep_tables_use_the_base_runs_at_the_base_value_on_the_swept_runs_only():
     base = PlannerSettings().as_dict()
     swept = {**base, "horizon": 20}
     rows = [_row("a", "outdoor", "magician", 0, 0.5, 0.9), _row("a", "outdoor", "magician", 1, 0.7, 0.7),
-            {**_row("a", "outdoor", "magician", 0, 0.8, 1.0), "key": "h20", "settings": swept, "sweep": {"horizon": 20}}]
+            _row("b", "outdoor", "magician", 0, 0.1, 0.2),  # a scene the sweep did not run
+            {**_row("a", "outdoor", "magician", 0, 0.8, 1.0), "key": "h20a0", "settings": swept, "sweep": {"horizon": 20}},
+            {**_row("a", "outdoor", "magician", 1, 0.6, 1.0), "key": "h20a1", "settings": swept, "sweep": {"horizon": 20}}]
     (title, table), = report_tables.sweep_tables(rows)
     assert title.startswith("horizon")
     assert "| horizon | 10 | 20 |" in table
-    assert "| magician AUC | 0.600 ± 0.100 | 0.800 ± 0.000 |" in table
-    assert "| magician runs | 2 | 1 |" in table
+    assert "| magician AUC | 0.600 ± 0.100 | 0.700 ± 0.100 |" in table  # scene b left out of the base value
+    assert "| magician runs | 2 | 2 |" in table
 
 
 def test_a_failed_run_is_listed_not_averaged_and_a_later_success_supersedes_it():
