@@ -13,6 +13,8 @@ again from every neighbouring pose (castle start 1: four refusals in a row along
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -41,24 +43,26 @@ class CollisionChecker:
         free = np.ones(len(starts), dtype=bool)
         if self.blocked:
             free &= [_segment_key(a, b) not in self.blocked for a, b in zip(starts, ends)]
-        if self.tree is None:
+        lengths = np.linalg.norm(ends - starts, axis=1)
+        todo = np.flatnonzero(free & (lengths >= 1e-9))
+        if self.tree is None or len(todo) == 0:
             return free
-        for k, (a, b) in enumerate(zip(starts, ends)):
-            if not free[k]:
-                continue
-            length = float(np.linalg.norm(b - a))
-            if length < 1e-9:
-                continue
-            near = self.tree.query_ball_point((a + b) / 2.0, length / 2.0 + self.radius)
-            if not near:
-                continue
-            p = self.points[near]
-            t = np.clip((p - a) @ (b - a) / length**2, 0.0, 1.0)
-            d = np.linalg.norm(p - (a + t[:, None] * (b - a)), axis=1)
-            closer = d < np.linalg.norm(p - a, axis=1) - 1e-9
-            free[k] = not bool(((d < self.radius) & closer).any())
+        # All segments in one k-d query and one vectorised distance test (a query per segment cost
+        # ~20 us of call overhead, ~800 segments a plan).
+        a, b, length = starts[todo], ends[todo], lengths[todo]
+        near = self.tree.query_ball_point((a + b) / 2.0, length / 2.0 + self.radius)
+        counts = np.fromiter(map(len, near), dtype=np.intp, count=len(near))
+        if counts.sum() == 0:
+            return free
+        segment = np.repeat(np.arange(len(todo)), counts)
+        p = self.points[np.fromiter(itertools.chain.from_iterable(near), dtype=np.intp, count=int(counts.sum()))]
+        a, ab = a[segment], (b - a)[segment]
+        t = np.clip(np.einsum("ij,ij->i", p - a, ab) / length[segment] ** 2, 0.0, 1.0)
+        d = np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+        closer = d < np.linalg.norm(p - a, axis=1) - 1e-9
+        blocked = np.bincount(segment[(d < self.radius) & closer], minlength=len(todo)) > 0
+        free[todo[blocked]] = False
         return free
-
 
 def refusal_wall(start: np.ndarray, target: np.ndarray, radius: float) -> np.ndarray:
     """[K, 3] points every ``radius / 2`` metres (so no segment slips between them) on the square of

@@ -135,3 +135,18 @@ def test_planar_states_are_keyed_modulo_a_full_turn():
     space = PlanarSpace(area=Box(min=(0, 0, 0), max=(5, 5, 1)), turn_deg=90)
     assert state_key(space, (1.0, 2.0, 0.0)) == state_key(space, (1.0, 2.0, 2 * np.pi))
     assert state_key(space, (1.0, 2.0, 0.0)) != state_key(space, (1.0, 2.0, np.pi / 2))
+
+
+def test_collision_checker_agrees_with_a_brute_force_test_on_random_segments():
+    from naive_planner import segment_free
+
+    rng = np.random.default_rng(3)
+    points = rng.uniform(0.0, 10.0, size=(400, 3))
+    checker = CollisionChecker(points, radius=0.6)
+    starts = rng.uniform(0.0, 10.0, size=(300, 3))
+    ends = starts + rng.normal(0.0, 1.5, size=(300, 3))
+    ends[:20] = starts[:20]  # rotations: always free
+    got = checker.segments_free(starts, ends)
+    expected = np.array([segment_free(points, a, b, 0.6) for a, b in zip(starts, ends)])
+    assert np.array_equal(got, expected)
+    assert got[:20].all() and 50 < (~got).sum() < 280  # both outcomes are well represented
