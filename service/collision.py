@@ -64,6 +64,7 @@ class CollisionChecker:
         free[todo[blocked]] = False
         return free
 
+
 def refusal_wall(start: np.ndarray, target: np.ndarray, radius: float) -> np.ndarray:
     """[K, 3] points every ``radius / 2`` metres (so no segment slips between them) on the square of
     half-width ``|target - start|`` through ``target``, perpendicular to the move."""

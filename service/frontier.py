@@ -24,6 +24,7 @@ from magician.schemas import DroneGridSpace, Intrinsics
 from .collision import CollisionChecker
 from .proxies import ProxyPoints
 from .search import state_key
+from .trajectory import max_move_length
 
 MAX_BFS_STATES = 20_000
 """Search budget: states explored before giving up on finding a frontier (a 10 x 10 x 4 grid with
@@ -183,8 +184,5 @@ def frontier_path(space: Any, root: Any, proxies: ProxyPoints, checker: Collisio
 
 def frontier_reach(space: Any, sensor_range: float) -> float:
     """How far a frontier may be from the camera to count as looked at: a few moves, within range."""
-    if isinstance(space, DroneGridSpace):
-        step = float(np.max(space.step))
-    else:
-        step = space.step
+    step = max_move_length(space)
     return min(sensor_range, 3.0 * step if math.isfinite(step) else sensor_range)

@@ -13,7 +13,6 @@ import numpy as np
 import torch
 
 from magician.schemas import (
-    DroneGridSpace,
     ErrorCode,
     ObserveReply,
     ObserveRequest,
@@ -29,6 +28,7 @@ from .occupancy import GeometricOccupancy, OccupancyModel
 from .proxies import ProxyPoints, proxy_count
 from .strategies import STRATEGIES
 from .surface_map import SurfaceMap
+from .trajectory import max_move_length
 
 MAX_POINTS_PER_VOXEL = 4
 MAX_MAP_POINTS = 4_000_000
@@ -187,10 +187,3 @@ class SessionState:
             index = torch.linspace(0, len(points) - 1, max_points, device=points.device).round().long()
             points = points[index]
         return points.cpu().numpy()
-
-
-def max_move_length(space) -> float:
-    """The longest translation one action of ``space`` makes, metres."""
-    if isinstance(space, DroneGridSpace):
-        return float(np.max(space.step))
-    return float(space.step)

@@ -77,8 +77,7 @@ class SurfaceMap:
                 f"points lie more than {_CELL_LIMIT} voxels of {self.voxel_size} m from the map origin; "
                 "use a larger voxel_size or move the origin"
             )
-        cell = cell + _OFFSET
-        return (cell[:, 0] << (2 * _BITS)) | (cell[:, 1] << _BITS) | cell[:, 2]
+        return _pack(cell)
 
     def add(self, points: torch.Tensor) -> int:
         """Add the [M, 3] world points (metres) that fit; return how many were added.
@@ -145,8 +144,8 @@ class SurfaceMap:
         return self._thinned[voxel][2]
 
     def _thin_keys(self, points: torch.Tensor, voxel: float) -> torch.Tensor:
-        cell = torch.floor((points.to(torch.float64) - self.origin) / voxel).to(torch.int64) + _OFFSET
-        return (cell[:, 0] << (2 * _BITS)) | (cell[:, 1] << _BITS) | cell[:, 2]
+        """Keys of the ``voxel``-metre cells (coarser than the map's voxels, so within the key range)."""
+        return _pack(torch.floor((points.to(torch.float64) - self.origin) / voxel).to(torch.int64))
 
     def _thin_from_scratch(self, voxel: float):
         """(sorted cell keys, map voxel key of each cell's point, the points) of :meth:`thinned`."""
@@ -162,12 +161,14 @@ class SurfaceMap:
             keys = self._thin_keys(new_points, voxel)
             first = _first_per_key(keys)  # map order: the first new point of a cell has the smallest voxel key
             keys, vkeys, points = keys[first], new_keys[first], new_points[first]
-            slot = torch.searchsorted(cells, keys).clamp(max=max(len(cells) - 1, 0))
-            known = (cells[slot] == keys) if len(cells) else torch.zeros_like(keys, dtype=torch.bool)
-            # A known cell changes hands only to a point of a voxel earlier in map order.
-            earlier = known & (vkeys < cell_voxel[slot] if len(cells) else known)
-            cell_voxel, cell_points = cell_voxel.clone(), cell_points.clone()
-            cell_voxel[slot[earlier]], cell_points[slot[earlier]] = vkeys[earlier], points[earlier]
+            known = torch.zeros_like(keys, dtype=torch.bool)
+            if len(cells):
+                slot = torch.searchsorted(cells, keys).clamp(max=len(cells) - 1)
+                known = cells[slot] == keys
+                # A known cell changes hands only to a point of a voxel earlier in map order.
+                earlier = known & (vkeys < cell_voxel[slot])
+                cell_voxel, cell_points = cell_voxel.clone(), cell_points.clone()
+                cell_voxel[slot[earlier]], cell_points[slot[earlier]] = vkeys[earlier], points[earlier]
             fresh = ~known
             cells = torch.cat([cells, keys[fresh]])
             order = torch.sort(cells).indices
@@ -227,11 +228,7 @@ def first_per_cell(points: torch.Tensor, cell: float) -> torch.Tensor:
         return points
     index = torch.floor((points - points.min(0).values) / cell).long()
     dims = index.max(0).values + 1
-    key = (index[:, 0] * dims[1] + index[:, 1]) * dims[2] + index[:, 2]
-    _, inverse = torch.unique(key, return_inverse=True)
-    first = torch.full((int(inverse.max()) + 1,), len(key), dtype=torch.long, device=points.device)
-    first = first.scatter_reduce(0, inverse, torch.arange(len(key), device=points.device), reduce="amin")
-    return points[torch.sort(first).values]
+    return points[_first_per_key((index[:, 0] * dims[1] + index[:, 1]) * dims[2] + index[:, 2])]
 
 
 def _first_per_key(keys: torch.Tensor) -> torch.Tensor:
@@ -242,3 +239,9 @@ def _first_per_key(keys: torch.Tensor) -> torch.Tensor:
     first = torch.full((int(inverse.max()) + 1,), len(keys), dtype=torch.long, device=keys.device)
     first = first.scatter_reduce(0, inverse, torch.arange(len(keys), device=keys.device), reduce="amin")
     return torch.sort(first).values
+
+
+def _pack(cell: torch.Tensor) -> torch.Tensor:
+    """One int64 key per [M, 3] signed cell index (|index| < _CELL_LIMIT), ordered like the cells."""
+    cell = cell + _OFFSET
+    return (cell[:, 0] << (2 * _BITS)) | (cell[:, 1] << _BITS) | cell[:, 2]

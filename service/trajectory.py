@@ -7,12 +7,19 @@ from typing import TYPE_CHECKING, Hashable
 
 import numpy as np
 
-from magician.schemas import ActionSpace, Beam, PlanParams, PlanResult, PlanStats, PlanStatus, snap_to_space
+from magician.schemas import ActionSpace, Beam, DroneGridSpace, PlanParams, PlanResult, PlanStats, PlanStatus, snap_to_space
 
 from .search import state_key
 
 if TYPE_CHECKING:
     from .session_state import SessionState
+
+
+def max_move_length(space: ActionSpace) -> float:
+    """The longest translation one action of ``space`` makes, metres."""
+    if isinstance(space, DroneGridSpace):
+        return float(np.max(space.step))
+    return float(space.step)
 
 
 def visited_keys(space: ActionSpace, poses) -> set[Hashable]:

@@ -24,9 +24,8 @@ from magician.service.gaussians import build_gaussians
 from magician.service.pipeline import PLANNING_RENDER, obstacle_points
 from magician.service.proxies import ProxyPoints
 from magician.service.render import render_batch
-from magician.service.session_state import max_move_length
 from magician.service.search import state_key
-from magician.service.trajectory import snap_to_space
+from magician.service.trajectory import max_move_length, snap_to_space
 
 
 @dataclass
