@@ -28,12 +28,12 @@ from magician.schemas import ObserveRequest, depth_to_points
 from magician.service.occupancy import GeometricOccupancy
 from magician.service.proxies import ProxyPoints
 from magician.service.session_state import SessionState
+from magician.service.strategies import STRATEGIES
 from magician.simulator.episode import EpisodeConfig, session_spec_for
 from magician.simulator.ground_truth import visible_surface
 from magician.simulator.metrics import CoverageTracker, auc
-from magician.simulator.robot import Robot
+from magician.simulator.rig import simulator_for
 from magician.simulator.scenes import load_scene
-from magician.simulator.sensor import DepthSensor, RayCaster
 
 
 class OracleOccupancy:
@@ -56,11 +56,10 @@ class OracleOccupancy:
 
 
 def run(scene, gt, strategy: str, start: int, steps: int, oracle: bool) -> dict:
-    caster = RayCaster(scene.mesh)
-    sensor = DepthSensor(scene.mesh, max_range=scene.spec.sensor_range, caster=caster)
-    robot = Robot(scene.mesh, clearance=scene.spec.robot_clearance, caster=caster)
+    rig = simulator_for(scene)
+    sensor, robot = rig.sensor, rig.robot
     spec = session_spec_for(scene, EpisodeConfig(strategy=strategy, start=start), sensor)
-    state = SessionState("oracle", spec, torch.device("cpu"))
+    state = SessionState("oracle", spec, torch.device("cpu"), STRATEGIES[spec.strategy])
     if oracle:
         state.occupancy = OracleOccupancy(scene.mesh, state.proxies, GeometricOccupancy())
     tracker = CoverageTracker(gt, scene.spec.coverage_epsilon)

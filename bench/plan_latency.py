@@ -25,18 +25,14 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the naive reference planner lives with the tests
-
-from naive_planner import naive_plan  # noqa: E402
-
 from magician.schemas import ObserveRequest, PlannerOptions  # noqa: E402
 from magician.service.device import resolve_device  # noqa: E402
+from magician.service.naive_planner import naive_plan  # noqa: E402
 from magician.service.session_state import SessionState  # noqa: E402
+from magician.service.strategies import STRATEGIES  # noqa: E402
 from magician.simulator.episode import EpisodeConfig, session_spec_for  # noqa: E402
-from magician.simulator.robot import Robot  # noqa: E402
+from magician.simulator.rig import simulator_for  # noqa: E402
 from magician.simulator.scenes import load_scene  # noqa: E402
-from magician.simulator.sensor import DepthSensor, RayCaster  # noqa: E402
 
 
 def percentile(values, q) -> float:
@@ -62,15 +58,14 @@ def main(argv=None) -> int:
         print(f"plan_latency: {exc}", file=sys.stderr)
         return 2
     scene = load_scene(args.scene)
-    caster = RayCaster(scene.mesh)
-    sensor = DepthSensor(scene.mesh, max_range=scene.spec.sensor_range, caster=caster)
-    robot = Robot(scene.mesh, clearance=scene.spec.robot_clearance, caster=caster)
+    rig = simulator_for(scene)
+    sensor, robot = rig.sensor, rig.robot
     spec = session_spec_for(scene, EpisodeConfig(strategy="magician", start=args.start), sensor)
     updates = {"planner": PlannerOptions(proxy_density=args.proxy_density)}
     if args.planning_scale is not None:
         updates["planning_intrinsics"] = spec.sensor_intrinsics.scaled(args.planning_scale)
     spec = spec.model_copy(update=updates)
-    state = SessionState("bench", spec, device)
+    state = SessionState("bench", spec, device, STRATEGIES[spec.strategy])
     params = spec.params
     camera = spec.planning_camera
     print(f"device {device} ({torch.get_num_threads()} threads), scene {scene.name}, {len(state.proxies)} proxies "
@@ -113,9 +108,8 @@ def measure(state, frames, params, step, repeats, with_naive) -> dict:
     times, plans = [], []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        plans.append(state.plan(params))
+        plans.append(state.strategy(state.view(), params, False).result)  # measured, not applied to the episode
         times.append(time.perf_counter() - t0)
-    state.n_plans -= repeats  # these plans were measurements, not part of the episode
     plan = plans[-1]
     row = {
         "step": step, "plan_p50_s": percentile(times, 50), "plan_p95_s": percentile(times, 95),

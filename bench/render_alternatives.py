@@ -28,15 +28,13 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))  # the reference renderer lives with the tests
+from magician.schemas import Intrinsics
+from magician.service.device import resolve_device
+from magician.service.render import RenderSettings, render_batch
+from magician.service.render.reference import reference_render
+from magician.simulator.scenes import load_scene
 
-from reference_renderer import reference_render  # noqa: E402
-
-from magician.schemas import Intrinsics  # noqa: E402
-from magician.service.device import resolve_device  # noqa: E402
-from magician.service.render import render_batch  # noqa: E402
-from magician.simulator.scenes import load_scene  # noqa: E402
+from render_tiles import render_batch_tiles  # next to this script: the benchmark's tile compositor
 
 
 def imagined_gaussians(scene, spacing: float, seed: int, surface_samples: int = 200_000):
@@ -80,7 +78,14 @@ def parse_variant(text: str) -> tuple[str, dict]:
     return name, kwargs
 
 
-def main(argv=None) -> int:
+def render_variant(name: str, kwargs: dict, means, opacities, scale, c2w, intrinsics, **inputs):
+    """``render_batch`` with method ``name`` and the settings ``kwargs``; ``tiles`` is this folder's."""
+    if name == "tiles":
+        return render_batch_tiles(means, opacities, scale, c2w, intrinsics, RenderSettings(**kwargs), **inputs)
+    return render_batch(means, opacities, scale, c2w, intrinsics, RenderSettings(method=name, **kwargs), **inputs)
+
+
+def parse_args(argv) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--device", default="cpu", help="cpu, cuda or auto (default: %(default)s)")
     parser.add_argument("--variants", nargs="+", default=["front_to_back", "tiles", "compiled"])
@@ -93,8 +98,53 @@ def main(argv=None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default="runs/bench/render_alternatives.json")
-    args = parser.parse_args(argv)
+    return parser.parse_args(argv)
 
+
+def reference_errors(variants, means_np, opacities_np, scale, cameras_np, novelty, weight, spacing,
+                     views) -> list[dict]:
+    """Each variant's error against the reference on the first ``views`` cameras at 57 x 32."""
+    device = novelty.device
+    means = torch.tensor(means_np, dtype=torch.float32, device=device)
+    opacities = torch.tensor(opacities_np, dtype=torch.float32, device=device)
+    cameras = torch.tensor(cameras_np[:views], dtype=torch.float32, device=device)
+    intrinsics = Intrinsics.from_vertical_fov(57, 32, 60.0)
+    c2w = cameras_np[:views]
+    start = time.perf_counter()
+    ref = reference_render(means_np, opacities_np, scale, c2w, intrinsics, novelty=novelty.cpu().numpy(),
+                           pixel_weight=weight)
+    ref_seconds = time.perf_counter() - start
+    errors = []
+    for name, kwargs in variants:
+        out = render_variant(name, kwargs, means, opacities, scale, cameras, intrinsics, novelty=novelty,
+                             pixel_weight=weight)
+        fast = {(int(b), int(i)): float(v) for b, i, v in
+                zip(out.contrib_view.cpu(), out.contrib_gaussian.cpu(), out.contrib_value.cpu())}
+        keys = set(fast) | set(ref.contrib)
+        scale_c = max(max(abs(v) for v in ref.contrib.values()), 1e-12) if ref.contrib else 1.0
+        seen = {(int(b), int(i)) for b, i in zip(out.seen_view.cpu(), out.seen_gaussian.cpu())}
+        err = dict(
+            variant=":".join([name] + [f"{k}={v}" for k, v in kwargs.items()]), spacing=spacing,
+            views=views, width=57, height=32, reference_seconds=ref_seconds,
+            depth_max_abs=float(np.abs(out.depth.cpu().numpy() - ref.depth).max()),
+            alpha_max_abs=float(np.abs(out.alpha.cpu().numpy() - ref.alpha).max()),
+            novelty_max_abs=float(np.abs(out.novelty.cpu().numpy() - ref.novelty).max()),
+            contrib_max_abs_over_max=max(abs(fast.get(k, 0.0) - ref.contrib.get(k, 0.0)) for k in keys) / scale_c
+            if keys else 0.0,
+            contrib_pairs_equal=set(fast) == set(ref.contrib),
+            seen_pairs_equal=seen == ref.seen,
+        )
+        errors.append(err)
+        print(f"  error vs reference, {err['variant']}, {views} views 57x32: depth {err['depth_max_abs']:.1e} m,"
+              f" alpha {err['alpha_max_abs']:.1e}, novelty {err['novelty_max_abs']:.1e},"
+              f" contributions {err['contrib_max_abs_over_max']:.1e} (of the largest),"
+              f" pairs equal {err['contrib_pairs_equal']}, seen equal {err['seen_pairs_equal']}"
+              f"  (reference {ref_seconds:.0f} s)", flush=True)
+    return errors
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     try:
         device = resolve_device(args.device)
     except (RuntimeError, ValueError) as exc:
@@ -131,8 +181,8 @@ def main(argv=None) -> int:
                     def run():
                         sync()
                         start = time.perf_counter()
-                        out = render_batch(means, opacities, scale, c2w, intrinsics, novelty=novelty,
-                                           pixel_weight=weight, method=name, **kwargs)
+                        out = render_variant(name, kwargs, means, opacities, scale, c2w, intrinsics, novelty=novelty,
+                                             pixel_weight=weight)
                         sync()
                         return time.perf_counter() - start, out
 
@@ -159,37 +209,8 @@ def main(argv=None) -> int:
                           f"  generated {row['generated_fragments_per_view']:8.0f}  rounds {row['rounds']}", flush=True)
 
         if args.error_views:
-            intrinsics = Intrinsics.from_vertical_fov(57, 32, 60.0)
-            c2w = cameras_np[:args.error_views]
-            start = time.perf_counter()
-            ref = reference_render(means_np, opacities_np, scale, c2w, intrinsics, novelty=novelty.cpu().numpy(),
-                                   pixel_weight=weight)
-            ref_seconds = time.perf_counter() - start
-            for name, kwargs in variants:
-                out = render_batch(means, opacities, scale, cameras[:args.error_views], intrinsics, novelty=novelty,
-                                   pixel_weight=weight, method=name, **kwargs)
-                fast = {(int(b), int(i)): float(v) for b, i, v in
-                        zip(out.contrib_view.cpu(), out.contrib_gaussian.cpu(), out.contrib_value.cpu())}
-                keys = set(fast) | set(ref.contrib)
-                scale_c = max(max(abs(v) for v in ref.contrib.values()), 1e-12) if ref.contrib else 1.0
-                seen = {(int(b), int(i)) for b, i in zip(out.seen_view.cpu(), out.seen_gaussian.cpu())}
-                err = dict(
-                    variant=":".join([name] + [f"{k}={v}" for k, v in kwargs.items()]), spacing=spacing,
-                    views=args.error_views, width=57, height=32, reference_seconds=ref_seconds,
-                    depth_max_abs=float(np.abs(out.depth.cpu().numpy() - ref.depth).max()),
-                    alpha_max_abs=float(np.abs(out.alpha.cpu().numpy() - ref.alpha).max()),
-                    novelty_max_abs=float(np.abs(out.novelty.cpu().numpy() - ref.novelty).max()),
-                    contrib_max_abs_over_max=max(abs(fast.get(k, 0.0) - ref.contrib.get(k, 0.0)) for k in keys) / scale_c
-                    if keys else 0.0,
-                    contrib_pairs_equal=set(fast) == set(ref.contrib),
-                    seen_pairs_equal=seen == ref.seen,
-                )
-                errors.append(err)
-                print(f"  error vs reference, {err['variant']}, {args.error_views} views 57x32: depth {err['depth_max_abs']:.1e} m,"
-                      f" alpha {err['alpha_max_abs']:.1e}, novelty {err['novelty_max_abs']:.1e},"
-                      f" contributions {err['contrib_max_abs_over_max']:.1e} (of the largest),"
-                      f" pairs equal {err['contrib_pairs_equal']}, seen equal {err['seen_pairs_equal']}"
-                      f"  (reference {ref_seconds:.0f} s)", flush=True)
+            errors += reference_errors(variants, means_np, opacities_np, scale, cameras_np, novelty, weight, spacing,
+                                       args.error_views)
 
     out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)

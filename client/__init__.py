@@ -2,7 +2,7 @@
 ``magician-service`` daemon over Zenoh, :class:`Session` streams posed depth frames and asks for plans.
 """
 
-from .client import DEFAULT_CONNECT, PlannerClient, Session, default_zenoh_config
+from .client import PlannerClient, Session, default_zenoh_config
 from .errors import (
     FailedPrecondition,
     InvalidArgument,
@@ -16,7 +16,6 @@ from .errors import (
 )
 
 __all__ = [
-    "DEFAULT_CONNECT",
     "FailedPrecondition",
     "InvalidArgument",
     "PlannerClient",

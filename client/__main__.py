@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from magician.schemas import DEFAULT_ENDPOINT
+
 from .client import PlannerClient
 from .errors import PlannerError
 
@@ -16,7 +18,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m magician.client", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     health = sub.add_parser("health", help="print the daemon's health reply; exit 1 if it does not answer")
-    health.add_argument("--connect", default="tcp/127.0.0.1:7447", help="daemon endpoint (default: %(default)s)")
+    health.add_argument("--connect", default=DEFAULT_ENDPOINT, help="daemon endpoint (default: %(default)s)")
     health.add_argument("--planner", default="default", help="planner name (default: %(default)s)")
     health.add_argument("--timeout", type=float, default=5.0, help="seconds to wait (default: %(default)s)")
     args = parser.parse_args(argv)

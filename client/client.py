@@ -23,6 +23,8 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from magician.schemas import (
+    DEFAULT_ENDPOINT,
+    ENCODING,
     CloseReply,
     CloseRequest,
     CreateSessionReply,
@@ -36,7 +38,6 @@ from magician.schemas import (
     ListSessionsRequest,
     ObserveReply,
     ObserveRequest,
-    PlanParams,
     PlanRequest,
     PlanResult,
     ResetReply,
@@ -58,8 +59,6 @@ from magician.schemas.keys import check_name
 
 from .errors import InvalidArgument, PlannerError, PlannerTimeout, PlannerUnavailable, SessionNotFound, error_from_body
 
-DEFAULT_CONNECT = "tcp/127.0.0.1:7447"
-ENCODING = "application/msgpack"
 R = TypeVar("R", bound=BaseModel)
 
 
@@ -83,19 +82,18 @@ def default_zenoh_config(connect: str | Sequence[str], mode: str = "peer") -> ze
 class PlannerClient:
     """Connection to one planner daemon (by name) over Zenoh.
 
-    Parameters
-    ----------
-    connect: endpoint(s) of the daemon, e.g. ``tcp/10.0.0.5:7447``.
-    planner: the daemon's ``--planner`` name.
-    timeout: default timeout of every call, seconds (plans on a CPU can need more: pass ``timeout=``).
-    mode: Zenoh mode, ``peer`` (listens on loopback only) or ``client`` (does not listen).
-    zenoh_config: a Zenoh JSON5 config file (or a ``zenoh.Config``) that replaces the defaults
-        entirely; ``connect`` and ``mode`` are then ignored.
+    Args:
+        connect: endpoint(s) of the daemon, e.g. ``tcp/10.0.0.5:7447``.
+        planner: the daemon's ``--planner`` name.
+        timeout: default timeout of every call, seconds (plans on a CPU can need more: pass ``timeout=``).
+        mode: Zenoh mode, ``peer`` (listens on loopback only) or ``client`` (does not listen).
+        zenoh_config: a Zenoh JSON5 config file (or a ``zenoh.Config``) that replaces the defaults
+            entirely; ``connect`` and ``mode`` are then ignored.
     """
 
     def __init__(
         self,
-        connect: str | Sequence[str] = DEFAULT_CONNECT,
+        connect: str | Sequence[str] = DEFAULT_ENDPOINT,
         planner: str = "default",
         timeout: float = 10.0,
         mode: str = "peer",
@@ -128,7 +126,7 @@ class PlannerClient:
 
     @property
     def zenoh_session(self) -> zenoh.Session:
-        """The underlying Zenoh session (e.g. to subscribe to the planner's status key)."""
+        """The underlying Zenoh session (e.g. to watch the planner's liveliness token yourself)."""
         return self._zenoh
 
     @property
@@ -270,10 +268,14 @@ class Session:
         return self._call("observe", request, ObserveReply, timeout)
 
     def plan(self, timeout: float | None = None, **overrides: Any) -> PlanResult:
-        """Ask for a trajectory from the current pose; ``overrides``: beam_width, horizon,
-        execute_steps, return_beams."""
+        """Ask for a trajectory from the current pose; ``overrides``: any :class:`PlanParams` field
+        (beam_width, horizon, execute_steps, discount, explored_fraction) for this call, and
+        return_beams."""
         request = _request(PlanRequest, "plan", **overrides)
-        _request(PlanParams, "plan", **{**self.spec.params.model_dump(), **request.overrides()})  # as the planner will
+        try:
+            self.spec.params.merged(**request.overrides())  # as the planner will
+        except ValidationError as exc:
+            raise _not_sent(exc, "plan") from None
         return self._call("plan", request, PlanResult, timeout)
 
     def state(self, include_points: bool = False, timeout: float | None = None, max_points: int | None = None) -> StateReply:
@@ -304,8 +306,11 @@ def _request(model: type[R], procedure: str, **fields: Any) -> R:
     try:
         return model(**fields)
     except ValidationError as exc:
-        body = validation_error_body(exc, f"{procedure} request (not sent)")
-        raise error_from_body(body) from None
+        raise _not_sent(exc, procedure) from None
+
+
+def _not_sent(exc: ValidationError, procedure: str) -> PlannerError:
+    return error_from_body(validation_error_body(exc, f"{procedure} request (not sent)"))
 
 
 def _reply(model: type[R], raw: bytes, procedure: str) -> R:

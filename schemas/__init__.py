@@ -4,7 +4,7 @@ expressions, error codes, geometric conventions and the protocol version.
 Importing this package needs only numpy, pydantic and msgpack.
 """
 
-from .action_space import ActionSpace, DroneGridSpace, GridIndex, PlanarSpace, PlanarState, snap_to_space
+from .action_space import ActionSpace, DroneGridSpace, GridIndex, PlanarSpace, PlanarState, RobotSpace
 from .codec import ALLOWED_DTYPES, CodecError, decode_array, encode_array, pack, unpack
 from .errors import ErrorBody, ErrorCode
 from .geometry import (
@@ -16,10 +16,11 @@ from .geometry import (
     check_rigid,
     depth_to_points,
     pixel_rays,
-    look_direction,
     pose_from_angles,
 )
 from .keys import (
+    DEFAULT_ENDPOINT,
+    ENCODING,
     ParsedKey,
     alive_key,
     parse_key,
@@ -27,11 +28,11 @@ from .keys import (
     procedure_key,
     queryable_key,
     session_key,
-    status_key,
 )
 from .messages import (
     DEFAULT_SENSOR_INTRINSICS,
     MAX_DEPTH_PIXELS,
+    STRATEGY_NAMES,
     PROCEDURES,
     Beam,
     CloseReply,

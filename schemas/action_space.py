@@ -7,7 +7,7 @@ and to interpret a pose it was sent. Everything here is plain numpy.
 from __future__ import annotations
 
 import math
-from typing import Annotated, ClassVar, Literal, Union
+from typing import Annotated, Any, ClassVar, Hashable, Literal, Union
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -21,11 +21,55 @@ PlanarState = tuple[float, float, float]
 """(x, y, yaw) of a :class:`PlanarSpace` robot; yaw is the heading about +Z from +X, radians."""
 
 
-class DroneGridSpace(BaseModel):
-    """Camera positions at the cell centres of a regular grid over ``camera_box``, orientations on an
-    elevation x azimuth grid. A move changes one index by +-1 (azimuth wraps): at most 10 neighbours."""
+class RobotSpace(BaseModel):
+    """What the planner and the simulator ask of a robot's action space. A new robot is a new
+    subclass (and one more member of :data:`ActionSpace`); nothing else needs to know its kind.
+
+    A *state* is whatever the subclass moves between (a grid index, a planar (x, y, yaw)); states
+    are hashable through :meth:`state_key`.
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
+
+    def pose(self, state: Any) -> np.ndarray:
+        """Camera-to-world 4x4 pose of ``state``."""
+        raise NotImplementedError
+
+    def camera_centre(self, state: Any) -> np.ndarray:
+        """[3] camera centre of ``state``, without building its rotation (the search asks for many)."""
+        raise NotImplementedError
+
+    def neighbours(self, state: Any) -> list[tuple[str, Any]]:
+        """The moves from ``state`` as ``(label, new_state)``, in the order ties are broken by."""
+        raise NotImplementedError
+
+    def snap(self, T_wc: np.ndarray) -> Any:
+        """The state nearest to a camera-to-world pose (how both sides read a pose they were sent)."""
+        raise NotImplementedError
+
+    def state_key(self, state: Any) -> Hashable:
+        """A hashable key that is equal for states that are the same pose."""
+        raise NotImplementedError
+
+    def position_key(self, state: Any) -> Hashable:
+        """A hashable key of the position part of ``state`` (what a collision test depends on);
+        :meth:`camera_centre` accepts it in place of a state."""
+        raise NotImplementedError
+
+    @property
+    def max_move_length(self) -> float:
+        """The longest translation one move makes, metres."""
+        raise NotImplementedError
+
+    @property
+    def can_rotate(self) -> bool:
+        """Whether some move turns the camera on the spot."""
+        raise NotImplementedError
+
+
+class DroneGridSpace(RobotSpace):
+    """Camera positions at the cell centres of a regular grid over ``camera_box``, orientations on an
+    elevation x azimuth grid. A move changes one index by +-1 (azimuth wraps): at most 10 neighbours."""
 
     kind: Literal["drone_grid"] = "drone_grid"
     camera_box: Box
@@ -105,7 +149,24 @@ class DroneGridSpace(BaseModel):
             out.append((label, tuple(new)))
         return out
 
-    def nearest_index(self, T_wc: np.ndarray) -> GridIndex:
+    def camera_centre(self, index: GridIndex) -> np.ndarray:
+        return self.position(*index[:3])
+
+    def state_key(self, index: GridIndex) -> Hashable:
+        return tuple(index)
+
+    def position_key(self, index: GridIndex) -> Hashable:
+        return tuple(int(i) for i in index[:3])
+
+    @property
+    def max_move_length(self) -> float:
+        return float(np.max(self.step))
+
+    @property
+    def can_rotate(self) -> bool:
+        return self.n_elevation * self.n_azimuth > 1
+
+    def snap(self, T_wc: np.ndarray) -> GridIndex:
         """The grid pose closest to ``T_wc`` (position by cell, then nearest elevation and azimuth)."""
         T = np.asarray(T_wc, dtype=np.float64)
         cell = np.floor((T[:3, 3] - np.asarray(self.camera_box.min)) / self.step).astype(int)
@@ -117,11 +178,9 @@ class DroneGridSpace(BaseModel):
         return (int(cell[0]), int(cell[1]), int(cell[2]), ie, ia)
 
 
-class PlanarSpace(BaseModel):
+class PlanarSpace(RobotSpace):
     """A wheeled robot: camera at a fixed height and pitch, state (x, y, yaw); actions forward by
     ``step`` metres, turn left / right by ``turn_deg``. The robot stays inside ``area``."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
 
     kind: Literal["planar"] = "planar"
     area: Box = Field(description="region the camera centre may occupy; its z range is ignored")
@@ -151,18 +210,31 @@ class PlanarSpace(BaseModel):
         out.append(("turn_right", (x, y, (yaw - turn) % (2 * math.pi))))
         return out
 
-    def state_of(self, T_wc: np.ndarray) -> PlanarState:
+    def camera_centre(self, state: PlanarState) -> np.ndarray:
+        return np.array([state[0], state[1], self.camera_height])
+
+    def state_key(self, state: PlanarState) -> Hashable:
+        # Rounded: a state reached by different move sequences differs in the last bits.
+        x, y, yaw = state
+        return (round(x, 6), round(y, 6), round(math.remainder(yaw, 2 * math.pi), 6))
+
+    def position_key(self, state: PlanarState) -> Hashable:
+        return (round(float(state[0]), 6), round(float(state[1]), 6))
+
+    @property
+    def max_move_length(self) -> float:
+        return float(self.step)
+
+    @property
+    def can_rotate(self) -> bool:
+        return True
+
+    def snap(self, T_wc: np.ndarray) -> PlanarState:
+        """(x, y, yaw) of a camera-to-world pose, as it is (the planar state space is continuous)."""
         T = np.asarray(T_wc, dtype=np.float64)
         _, yaw = angles_from_pose(T)
         return (float(T[0, 3]), float(T[1, 3]), yaw)
 
 
 ActionSpace = Annotated[Union[DroneGridSpace, PlanarSpace], Field(discriminator="kind")]
-
-
-def snap_to_space(space: Union[DroneGridSpace, PlanarSpace], T_wc: np.ndarray):
-    """The action-space state of a camera-to-world pose: the drone's nearest grid index, or the
-    planar robot's (x, y, yaw). Shared by the planner and the simulator, so both agree on it."""
-    if isinstance(space, DroneGridSpace):
-        return space.nearest_index(T_wc)
-    return space.state_of(T_wc)
+"""A session's action space on the wire, told apart by ``kind``."""

@@ -156,12 +156,6 @@ class Box(BaseModel):
         return np.all((p >= np.asarray(self.min) - margin) & (p <= np.asarray(self.max) + margin), axis=-1)
 
 
-def look_direction(elevation: float, azimuth: float) -> np.ndarray:
-    """Unit optical axis in the world for an elevation and azimuth (radians)."""
-    ce = math.cos(elevation)
-    return np.array([ce * math.cos(azimuth), ce * math.sin(azimuth), math.sin(elevation)])
-
-
 def pose_from_angles(position: Any, elevation: float, azimuth: float) -> np.ndarray:
     """Camera-to-world pose at ``position`` looking along (elevation, azimuth), no roll.
 

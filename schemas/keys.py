@@ -14,6 +14,11 @@ from .version import PROTOCOL_VERSION
 ROOT = "magician"
 VERSION_CHUNK = f"@v{PROTOCOL_VERSION}"
 
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+"""Where the daemon listens and the SDK connects unless told otherwise (loopback only)."""
+ENCODING = "application/msgpack"
+"""Zenoh encoding of every request and reply payload."""
+
 PLANNER_PROCEDURES = ("health", "create_session", "list_sessions")
 SESSION_PROCEDURES = ("observe", "plan", "state", "reset", "close")
 
@@ -43,10 +48,6 @@ def session_key(planner: str, session_id: str, procedure: str) -> str:
 def alive_key(planner: str) -> str:
     """Liveliness token, declared only once the planner is ready to answer."""
     return f"{planner_prefix(planner)}/alive"
-
-
-def status_key(planner: str) -> str:
-    return f"{planner_prefix(planner)}/status"
 
 
 def queryable_key(planner: str) -> str:

@@ -6,12 +6,13 @@ Models forbid unknown fields so that a misspelt option is an error, not a silent
 
 from __future__ import annotations
 
+import copy
 import math
 from enum import Enum
 from typing import Any, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from .action_space import ActionSpace
@@ -24,6 +25,9 @@ MAX_DEPTH_PIXELS = 4096 * 2048
 
 PLANNING_SCALE = 0.125
 """Default planning resolution relative to the sensor's."""
+
+STRATEGY_NAMES = ("magician", "greedy", "frontier", "random")
+"""The strategies every planner serves, in the order tables list them (DESIGN §7)."""
 
 DEFAULT_SENSOR_INTRINSICS = Intrinsics.from_vertical_fov(456, 256, 60.0)
 """The simulator's depth camera: 456x256 pixels, 60 degrees vertical field of view."""
@@ -60,6 +64,12 @@ class PlanParams(WireModel):
         default=0.02, ge=0.0, le=1.0,
         description="status 'explored' once the best accumulated gain falls below this fraction of the first plan's",
     )
+
+    def merged(self, **overrides: Any) -> "PlanParams":
+        """These parameters with ``overrides`` (``None`` values ignored), validated again; raises
+        pydantic's ``ValidationError`` when the combination is invalid."""
+        changes = {k: v for k, v in overrides.items() if v is not None}
+        return PlanParams.model_validate({**self.model_dump(), **changes}) if changes else self
 
     @model_validator(mode="after")
     def _execute_within_horizon(self) -> "PlanParams":
@@ -227,16 +237,33 @@ class PlanStatus(str, Enum):
     EXPLORED = "explored"
 
 
-class PlanRequest(Request):
-    beam_width: Optional[int] = Field(default=None, ge=1, le=256)
-    horizon: Optional[int] = Field(default=None, ge=1, le=200)
-    execute_steps: Optional[int] = Field(default=None, ge=1, le=200)
-    explored_fraction: Optional[float] = Field(default=None, ge=0.0, le=1.0)
+def _optional_copy(model: type[BaseModel]) -> dict[str, Any]:
+    """``model``'s fields as optional ones (default ``None``) with the same limits and descriptions,
+    for a request that overrides some of them."""
+    fields = {}
+    for name, info in model.model_fields.items():
+        optional = copy.copy(info)
+        optional.default = None
+        optional.default_factory = None
+        fields[name] = (Optional[info.annotation], optional)
+    return fields
+
+
+class _PlanRequestBase(Request):
     return_beams: bool = False
 
-    def overrides(self) -> dict[str, float]:
-        fields = ("beam_width", "horizon", "execute_steps", "explored_fraction")
-        return {k: v for k in fields if (v := getattr(self, k)) is not None}
+    def overrides(self) -> dict[str, Any]:
+        """The :class:`PlanParams` fields this request sets."""
+        return {k: v for k in PlanParams.model_fields if (v := getattr(self, k)) is not None}
+
+
+PlanRequest = create_model(
+    "PlanRequest",
+    __base__=_PlanRequestBase,
+    __doc__="One plan call: every :class:`PlanParams` field may be overridden for this call only.",
+    __module__=__name__,
+    **_optional_copy(PlanParams),
+)
 
 
 class PlanStats(WireModel):

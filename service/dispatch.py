@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from typing import Any, Callable
+from typing import Any, Callable, Mapping
 
 import torch
 from pydantic import BaseModel, ValidationError
@@ -32,7 +32,6 @@ from magician.schemas import (
     HealthReply,
     ListSessionsReply,
     ObserveRequest,
-    PlanParams,
     PlanRequest,
     Reply,
     ResetReply,
@@ -50,6 +49,7 @@ from magician.schemas.keys import PLANNER_PROCEDURES, SESSION_PROCEDURES, check_
 from . import __version__
 from .errors import ServiceError
 from .session_state import SessionState
+from .session_view import Strategy
 from .strategies import STRATEGIES
 
 log = logging.getLogger("magician.service")
@@ -58,8 +58,10 @@ class Dispatcher:
     """All sessions of one planner and the procedures that act on them. Not thread-safe: one
     worker thread owns it."""
 
-    def __init__(self, planner_name: str, device: torch.device | str, max_sessions: int = 64):
+    def __init__(self, planner_name: str, device: torch.device | str, max_sessions: int = 64,
+                 strategies: Mapping[str, Strategy] = STRATEGIES):
         self.planner = check_name(planner_name)
+        self.strategies = dict(strategies)
         self.device = torch.device(device)
         self.max_sessions = max_sessions
         self.sessions: dict[str, SessionState] = {}
@@ -141,16 +143,16 @@ class Dispatcher:
             device=str(self.device),
             n_sessions=len(self.sessions),
             uptime_s=time.monotonic() - self._started,
-            strategies=sorted(STRATEGIES),
+            strategies=sorted(self.strategies),
         )
 
     def create_session(self, request: CreateSessionRequest) -> CreateSessionReply:
         spec = request.spec
-        if spec.strategy not in STRATEGIES:
+        if spec.strategy not in self.strategies:
             raise ServiceError(
                 ErrorCode.UNIMPLEMENTED,
-                f"unknown strategy {spec.strategy!r}; this planner offers: {', '.join(sorted(STRATEGIES))}",
-                {"strategy": spec.strategy, "known": sorted(STRATEGIES)},
+                f"unknown strategy {spec.strategy!r}; this planner offers: {', '.join(sorted(self.strategies))}",
+                {"strategy": spec.strategy, "known": sorted(self.strategies)},
             )
         if len(self.sessions) >= self.max_sessions:
             raise ServiceError(
@@ -172,7 +174,7 @@ class Dispatcher:
                     f"session id {session_id!r} is already in use; choose another id or attach to the session",
                     {"session_id": session_id},
                 )
-        self.sessions[session_id] = SessionState(session_id, spec, self.device)
+        self.sessions[session_id] = SessionState(session_id, spec, self.device, self.strategies[spec.strategy])
         log.info("session %s created (strategy %s, %s)", session_id, spec.strategy, spec.action_space.kind)
         return CreateSessionReply(session_id=session_id, spec=spec)
 
@@ -185,7 +187,10 @@ class Dispatcher:
         return session.integrate(request)
 
     def plan(self, session: SessionState, request: PlanRequest):
-        params = _validate(PlanParams, {**session.spec.params.model_dump(), **request.overrides()}, "plan")
+        try:
+            params = session.spec.params.merged(**request.overrides())
+        except ValidationError as exc:
+            raise _invalid(exc, "plan") from None
         return session.plan(params, request.return_beams)
 
     def state(self, session: SessionState, request: StateRequest) -> StateReply:
@@ -251,5 +256,9 @@ def _validate(model: type[BaseModel], body: dict[str, Any], procedure: str) -> A
     try:
         return model.model_validate(body)
     except ValidationError as exc:
-        error = validation_error_body(exc, f"{procedure} request")
-        raise ServiceError(error.code, error.message, error.details) from None
+        raise _invalid(exc, procedure) from None
+
+
+def _invalid(exc: ValidationError, procedure: str) -> ServiceError:
+    error = validation_error_body(exc, f"{procedure} request")
+    return ServiceError(error.code, error.message, error.details)

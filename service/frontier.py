@@ -19,12 +19,10 @@ from typing import Any, Hashable
 import numpy as np
 import torch
 
-from magician.schemas import DroneGridSpace, Intrinsics
+from magician.schemas import Intrinsics, RobotSpace
 
 from .collision import CollisionChecker
 from .proxies import ProxyPoints
-from .search import state_key
-from .trajectory import max_move_length
 
 MAX_BFS_STATES = 20_000
 """Search budget: states explored before giving up on finding a frontier (a 10 x 10 x 4 grid with
@@ -78,7 +76,7 @@ def count_in_view(points: np.ndarray, poses: np.ndarray, intrinsics: Intrinsics,
     return inside.sum(axis=1)
 
 
-def _bfs_plan(space: Any, root: Any, frontier: np.ndarray, checker: CollisionChecker, intrinsics: Intrinsics,
+def _bfs_plan(space: RobotSpace, root: Any, frontier: np.ndarray, checker: CollisionChecker, intrinsics: Intrinsics,
               reach: float, visited: set, min_count: int) -> tuple[list, list[str]] | None | tuple[()]:
     """Breadth-first over action-space states (every move costs one step, rotations included) to
     the nearest unvisited state that sees at least ``min_count`` frontier points; of the states at
@@ -87,7 +85,7 @@ def _bfs_plan(space: Any, root: Any, frontier: np.ndarray, checker: CollisionChe
 
     Returns (states, actions) from ``root``; None if the robot can move but no unvisited state in
     reach sees any frontier point; ``()`` if it cannot move at all."""
-    root_key = state_key(space, root)
+    root_key = space.state_key(root)
     parents: dict[Hashable, tuple[Hashable, str, Any] | None] = {root_key: None}
     layer = [root]
     free_cache: dict[tuple, bool] = {}
@@ -96,15 +94,15 @@ def _bfs_plan(space: Any, root: Any, frontier: np.ndarray, checker: CollisionChe
     while layer and len(parents) < MAX_BFS_STATES:
         children: list[tuple[Hashable, Any, str, Hashable, tuple]] = []
         for state in layer:
-            key = state_key(space, state)
+            key = space.state_key(state)
             for action, nxt in space.neighbours(state):
-                k = state_key(space, nxt)
+                k = space.state_key(nxt)
                 if k not in parents:
-                    children.append((k, nxt, action, key, (_cell(space, state), _cell(space, nxt))))
+                    children.append((k, nxt, action, key, (space.position_key(state), space.position_key(nxt))))
         unknown = [c[4] for c in children if c[4] not in free_cache]
         if unknown:
-            a = np.stack([_position(space, c[0]) for c in unknown]).reshape(-1, 3)
-            b = np.stack([_position(space, c[1]) for c in unknown]).reshape(-1, 3)
+            a = np.stack([space.camera_centre(c[0]) for c in unknown]).reshape(-1, 3)
+            b = np.stack([space.camera_centre(c[1]) for c in unknown]).reshape(-1, 3)
             free_cache.update(zip(unknown, checker.segments_free(a, b).tolist()))
         layer, keys = [], []
         for k, nxt, action, parent, edge in children:
@@ -129,7 +127,7 @@ def _bfs_plan(space: Any, root: Any, frontier: np.ndarray, checker: CollisionChe
         # No pose sees min_count any more (late in an episode the frontier is scattered in small
         # pieces): the nearest of those that see the most of it, rather than stopping early.
         return _path(parents, best[1])
-    return None if moved or _has_rotation(space) else ()
+    return None if moved or space.can_rotate else ()
 
 
 def _path(parents: dict, key: Hashable) -> tuple[list, list[str]]:
@@ -143,33 +141,16 @@ def _path(parents: dict, key: Hashable) -> tuple[list, list[str]]:
     return states[::-1], actions[::-1]
 
 
-def _cell(space: Any, state: Any) -> tuple:
-    """The position part of a state (what a collision test depends on)."""
-    if isinstance(space, DroneGridSpace):
-        return tuple(int(i) for i in state[:3])
-    return (round(float(state[0]), 6), round(float(state[1]), 6))
-
-
-def _position(space: Any, cell: tuple) -> np.ndarray:
-    if isinstance(space, DroneGridSpace):
-        return space.position(*cell)
-    return np.array([cell[0], cell[1], space.camera_height])
-
-
-def _has_rotation(space: Any) -> bool:
-    return not isinstance(space, DroneGridSpace) or space.n_elevation * space.n_azimuth > 1
-
-
-def frontier_path(space: Any, root: Any, proxies: ProxyPoints, checker: CollisionChecker, intrinsics: Intrinsics,
+def frontier_path(space: RobotSpace, root: Any, proxies: ProxyPoints, checker: CollisionChecker, intrinsics: Intrinsics,
                   reach: float, visited: set | None = None,
                   robot_positions: np.ndarray | None = None) -> tuple[str, list, list[str], int]:
     """(status, states, actions, n_frontier): status is "ok", "explored" (no frontier left, or no
     unvisited pose that sees one is reachable) or "no_free_move" (the robot cannot move at all).
 
-    ``visited``: :func:`~magician.service.search.state_key` of every pose the robot has been at
+    ``visited``: ``space.state_key`` of every pose the robot has been at
     (the root counts as visited whether listed or not); none of them is a goal.
     ``robot_positions``: [K, 3] camera centres so far (known free, see :func:`frontier_points`)."""
-    visited = set(visited or ()) | {state_key(space, root)}
+    visited = set(visited or ()) | {space.state_key(root)}
     frontier = frontier_points(proxies, robot_positions)
     if len(frontier) == 0:
         return "explored", [], [], 0
@@ -182,7 +163,7 @@ def frontier_path(space: Any, root: Any, proxies: ProxyPoints, checker: Collisio
     return "ok", found[0], found[1], len(frontier)
 
 
-def frontier_reach(space: Any, sensor_range: float) -> float:
+def frontier_reach(space: RobotSpace, sensor_range: float) -> float:
     """How far a frontier may be from the camera to count as looked at: a few moves, within range."""
-    step = max_move_length(space)
+    step = space.max_move_length
     return min(sensor_range, 3.0 * step if math.isfinite(step) else sensor_range)

@@ -3,38 +3,27 @@
     proxies → occupancy → Imagined Gaussians → render (each distinct pose once) → gain → beam search
 
 ``plan_beam_search`` serves both ``magician`` (beam search) and ``greedy`` (N_b = N_d = 1 on the
-same gain). It only reads the session state; the stage times go into the plan's stats.
+same gain). It reads a :class:`~magician.service.session_view.SessionView` and returns the new
+reference of the 'explored' status in its update; the stage times go into the plan's stats.
 """
 
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from dataclasses import replace
 
 import numpy as np
 import torch
 
-from magician.schemas import Beam, Intrinsics, PlanParams, PlanResult, PlanStats, PlanStatus
+from magician.schemas import Beam, Intrinsics, PlanParams, PlanStats, PlanStatus
 
 from .collision import CollisionChecker
 from .gain import ViewEffect, depth_threshold, depth_weight, split_view_effects
 from .gaussians import ImaginedGaussians, build_gaussians
-from .render import render_batch
-from .render_project import GaussianBlocks, gaussian_blocks
+from .render import PLANNING_RENDER, GaussianBlocks, gaussian_blocks, render_batch
+from .plan_reply import plan_outcome, visited_keys
 from .search import beam_search
-from .trajectory import plan_result, snap_to_space, visited_keys
-
-if TYPE_CHECKING:
-    from .session_state import SessionState
-
-PLANNING_RENDER = {"t_stop": 1e-2, "dilation": 0.0}
-"""Renderer settings of the gain, where they differ from the 3DGS defaults of ``render_batch``.
-
-``t_stop``: a pixel ends once its transmittance would fall below 1 % (3DGS: 0.01 %): what is left
-could change a pixel's weighted novelty by at most 1 %, while the faint fragments behind were half
-of all blended ones. ``dilation``: no 0.3 px^2 low-pass; it is an anti-aliasing filter for training
-at full resolution, and at the planning resolution it only widened every footprint. Together they
-cut the render time of a plan by about a third on the castle benchmark (bench/plan_latency.py)."""
+from .session_view import PlanOutcome, SessionView
 
 
 def render_effects(
@@ -47,38 +36,39 @@ def render_effects(
         empty = torch.zeros(0, dtype=torch.long, device=gaussians.means.device)
         return [ViewEffect(empty, empty.float(), empty) for _ in range(len(poses))]
     c2w = torch.as_tensor(np.asarray(poses), dtype=torch.float32, device=gaussians.means.device)
+    settings = replace(PLANNING_RENDER, max_range=max_range)
     out = render_batch(
-        gaussians.means, gaussians.opacities, gaussians.scale, c2w, intrinsics,
-        pixel_weight=lambda depth: depth_weight(depth, d_th, max_range), max_range=max_range, blocks=blocks, **PLANNING_RENDER,
+        gaussians.means, gaussians.opacities, gaussians.scale, c2w, intrinsics, settings,
+        pixel_weight=lambda depth: depth_weight(depth, d_th, max_range), blocks=blocks,
     )
     return split_view_effects(len(poses), out.contrib_view, out.contrib_gaussian, out.contrib_value,
                               out.seen_view, out.seen_gaussian)
 
 
-def obstacle_points(state: "SessionState", voxel: float, extra: torch.Tensor | None = None) -> np.ndarray:
+def obstacle_points(view: SessionView, voxel: float, extra: torch.Tensor | None = None) -> np.ndarray:
     """Observed surface points (one per ``voxel`` metres) plus ``extra`` [K, 3] points (the occupied
     Gaussian centres), as [M, 3] float64 for the collision checker."""
-    points = state.map.thinned(voxel)
+    points = view.map.thinned(voxel)
     if extra is not None:
         points = torch.cat([points, extra.to(points.device)])
     return points.cpu().numpy().astype(np.float64)
 
 
-def collision_checker(state: "SessionState", gaussians: ImaginedGaussians | None = None) -> CollisionChecker:
+def collision_checker(view: SessionView, gaussians: ImaginedGaussians | None = None) -> CollisionChecker:
     """Moves must keep the session's collision radius from the map (and the Gaussians, if given)."""
-    radius = state.collision_radius
+    radius = view.collision_radius
     extra = None if gaussians is None else gaussians.means
-    return CollisionChecker(obstacle_points(state, radius / 2.0, extra), radius, state.refused_segments)
+    return CollisionChecker(obstacle_points(view, radius / 2.0, extra), radius, list(view.refused_segments))
 
 
-def plan_beam_search(state: "SessionState", params: PlanParams, return_beams: bool, greedy: bool = False) -> PlanResult:
+def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, greedy: bool = False) -> PlanOutcome:
     """Beam search (or greedy one-step search) over the Imagined-Gaussian coverage gain."""
     t0 = time.perf_counter()
-    spec = state.spec
-    occupancy = state.occupancy.predict(state.proxies)
+    spec = view.spec
+    occupancy = view.occupancy.predict(view.proxies)
     t1 = time.perf_counter()
-    gaussians = build_gaussians(state.proxies, occupancy)
-    checker = collision_checker(state, gaussians)
+    gaussians = build_gaussians(view.proxies, occupancy)
+    checker = collision_checker(view, gaussians)
     t2 = time.perf_counter()
 
     beam_width, horizon = (1, 1) if greedy else (params.beam_width, params.horizon)
@@ -87,9 +77,9 @@ def plan_beam_search(state: "SessionState", params: PlanParams, return_beams: bo
     space = spec.action_space
     blocks = gaussian_blocks(gaussians.means, gaussians.opacities, gaussians.scale) if len(gaussians) else None
     result = beam_search(
-        space, snap_to_space(space, state.current_pose), gaussians.novelty,
+        space, space.snap(view.current_pose), gaussians.novelty,
         lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range, blocks),
-        checker, beam_width, horizon, frozenset(visited_keys(space, state.camera_poses)), params.discount,
+        checker, beam_width, horizon, frozenset(visited_keys(space, view.camera_poses)), params.discount,
     )
     best = result.best
     stats = PlanStats(
@@ -107,15 +97,17 @@ def plan_beam_search(state: "SessionState", params: PlanParams, return_beams: bo
         beams = [Beam(poses=np.stack([space.pose(s) for s in b.states[1:]]).reshape(-1, 4, 4), actions=b.actions,
                       gain=b.total) for b in result.beams]
     if not best.actions:
-        return plan_result(state, params, poses, [], [], stats, status=PlanStatus.NO_FREE_MOVE, beams=beams,
-                           reason=f"every move from the current pose passes within {state.collision_radius:.2f} m "
-                           "of a mapped obstacle")
+        return plan_outcome(view, params, poses, [], [], stats, status=PlanStatus.NO_FREE_MOVE, beams=beams,
+                            reason=f"every move from the current pose passes within {view.collision_radius:.2f} m "
+                            "of a mapped obstacle")
     status, reason = PlanStatus.OK, f"best of {len(result.beams)} beams, accumulated gain {best.total:.1f}"
-    if state.first_plan_gain is None and best.total > 0:
-        state.first_plan_gain = best.total
-    reference = state.first_plan_gain
+    reference = view.first_plan_gain
+    first_plan_gain = None
+    if reference is None and best.total > 0:
+        reference = first_plan_gain = best.total
     if reference is not None and best.total < params.explored_fraction * reference:
         status = PlanStatus.EXPLORED
         reason = (f"best accumulated gain {best.total:.2f} is below {params.explored_fraction:g} x the first "
                   f"plan's {reference:.2f}: nothing novel left within reach")
-    return plan_result(state, params, poses, best.actions, best.gains, stats, status=status, reason=reason, beams=beams)
+    return plan_outcome(view, params, poses, best.actions, best.gains, stats, status=status, reason=reason, beams=beams,
+                        first_plan_gain=first_plan_gain)

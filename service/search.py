@@ -14,15 +14,14 @@ revisited; they just score little, their Gaussians being no longer novel for tha
 
 from __future__ import annotations
 
-import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Hashable, Sequence
 
 import numpy as np
 import torch
 
-from magician.schemas import DroneGridSpace
+from magician.schemas import RobotSpace
 
 from .collision import CollisionChecker
 from .gain import ViewEffect
@@ -56,21 +55,12 @@ class SearchResult:
     render_time_s: float = 0.0
     search_time_s: float = 0.0
     depth_reached: int = 0
-    stats: dict[str, Any] = field(default_factory=dict)
-
-
-def state_key(space: Any, state: Any) -> Hashable:
-    """A hashable key of an action-space state: grid indices, or a rounded planar (x, y, yaw)."""
-    if isinstance(space, DroneGridSpace):
-        return tuple(state)
-    x, y, yaw = state
-    return (round(x, 6), round(y, 6), round(math.remainder(yaw, 2 * math.pi), 6))
 
 
 class ViewCache:
     """Renders each distinct pose once per plan; batches the poses that are new at each depth."""
 
-    def __init__(self, space: Any, evaluate: Evaluate):
+    def __init__(self, space: RobotSpace, evaluate: Evaluate):
         self.space = space
         self.evaluate = evaluate
         self.effects: dict[Hashable, ViewEffect] = {}
@@ -79,7 +69,7 @@ class ViewCache:
     def ensure(self, states: Sequence[Any]) -> None:
         missing: dict[Hashable, Any] = {}
         for s in states:
-            key = state_key(self.space, s)
+            key = self.space.state_key(s)
             if key not in self.effects and key not in missing:
                 missing[key] = s
         if not missing:
@@ -91,17 +81,10 @@ class ViewCache:
         self.render_time_s += time.perf_counter() - t0
 
     def __getitem__(self, state: Any) -> ViewEffect:
-        return self.effects[state_key(self.space, state)]
+        return self.effects[self.space.state_key(state)]
 
 
-def _position(space: Any, state: Any) -> np.ndarray:
-    """Camera centre of a state, without building its rotation (the search asks for many)."""
-    if isinstance(space, DroneGridSpace):
-        return space.position(*state[:3])
-    return np.array([state[0], state[1], space.camera_height])
-
-
-def expand(space: Any, beams: Sequence[BeamPath], checker: CollisionChecker | None,
+def expand(space: RobotSpace, beams: Sequence[BeamPath], checker: CollisionChecker | None,
            visited: frozenset = frozenset()) -> tuple[list[tuple[int, str, Any]], int]:
     """The collision-free children of ``beams`` as (beam rank, action, state), in deterministic order
     (beam rank, then the action space's move order), and the number rejected by the checker. Of a
@@ -109,24 +92,24 @@ def expand(space: Any, beams: Sequence[BeamPath], checker: CollisionChecker | No
     children: list[tuple[int, str, Any]] = []
     starts, ends = [], []
     for rank, beam in enumerate(beams):
-        start = _position(space, beam.node)
+        start = space.camera_centre(beam.node)
         for action, state in space.neighbours(beam.node):
             children.append((rank, action, state))
             starts.append(start)
-            ends.append(_position(space, state))
+            ends.append(space.camera_centre(state))
     if checker is None or not children:
         free = [True] * len(children)
     else:
         free = checker.segments_free(np.array(starts), np.array(ends)).tolist()
     kept = [c for c, ok in zip(children, free) if ok]
     if visited:
-        fresh = {c[0] for c in kept if state_key(space, c[2]) not in visited}  # beams with a new pose
-        kept = [c for c in kept if c[0] not in fresh or state_key(space, c[2]) not in visited]
+        fresh = {c[0] for c in kept if space.state_key(c[2]) not in visited}  # beams with a new pose
+        kept = [c for c in kept if c[0] not in fresh or space.state_key(c[2]) not in visited]
     return kept, len(children) - sum(free)
 
 
 def beam_search(
-    space: Any,
+    space: RobotSpace,
     root: Any,
     base_novelty: torch.Tensor,
     evaluate: Evaluate,

@@ -12,7 +12,7 @@ from typing import Optional
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from magician.schemas import alive_key, queryable_key
+from magician.schemas import DEFAULT_ENDPOINT, ENCODING, alive_key, queryable_key
 from magician.schemas.keys import check_name
 
 from .device import resolve_device
@@ -21,10 +21,6 @@ from .render import warm_up_renderer
 
 log = logging.getLogger("magician.service")
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-ENCODING = "application/msgpack"
-
-
 class ServiceConfig(BaseModel):
     """Settings of one daemon; ``magician-service --help`` shows the same descriptions."""
 
@@ -32,7 +28,7 @@ class ServiceConfig(BaseModel):
 
     listen: Optional[list[str]] = Field(
         default=None,
-        description=f"Zenoh endpoint to listen on (repeatable); default {DEFAULT_LISTEN}, "
+        description=f"Zenoh endpoint to listen on (repeatable); default {DEFAULT_ENDPOINT}, "
         "or the --zenoh-config file's own when one is given",
     )
     connect: list[str] = Field(default_factory=list, description="Zenoh endpoint to connect to (repeatable)")
@@ -60,7 +56,7 @@ def zenoh_config(config: ServiceConfig) -> zenoh.Config:
     else:
         conf = zenoh.Config.from_json5(json.dumps({
             "mode": "peer",
-            "listen": {"endpoints": [DEFAULT_LISTEN]},
+            "listen": {"endpoints": [DEFAULT_ENDPOINT]},
             "scouting": {"multicast": {"enabled": False}},
             "transport": {"shared_memory": {"enabled": False}},
         }))

@@ -1,7 +1,9 @@
-"""The state of one planning session: everything a strategy may read, owned by one object.
+"""The state of one planning session, owned by one object.
 
 A session is one exploration of one scene by one robot (DESIGN §5). ``integrate`` computes a frame's
 contribution completely before it changes anything, so a failing frame leaves the session as it was.
+``plan`` hands the session's strategy a read-only view and applies the update it returns, so a
+failing plan changes nothing either.
 """
 
 from __future__ import annotations
@@ -26,9 +28,8 @@ from magician.schemas import (
 from .errors import ServiceError
 from .occupancy import GeometricOccupancy, OccupancyModel
 from .proxies import ProxyPoints, proxy_count
-from .strategies import STRATEGIES
+from .session_view import PlanUpdate, SessionView, Strategy
 from .surface_map import SurfaceMap
-from .trajectory import max_move_length
 
 MAX_POINTS_PER_VOXEL = 4
 MAX_MAP_POINTS = 4_000_000
@@ -39,9 +40,11 @@ old would be integrated again; clients retry within seconds, so this never happe
 
 
 class SessionState:
-    """Surface map, camera history, counters and the seeded random generator of one session."""
+    """Surface map, camera history, counters and the seeded random generator of one session.
 
-    def __init__(self, session_id: str, spec: SessionSpec, device: torch.device):
+    ``strategy`` plans for it (the dispatcher looks it up by ``spec.strategy``)."""
+
+    def __init__(self, session_id: str, spec: SessionSpec, device: torch.device, strategy: Strategy):
         voxel_size = spec.voxel_size
         max_cells = float(np.max(spec.bounds.extent)) / voxel_size
         if max_cells >= 2**20:
@@ -53,6 +56,7 @@ class SessionState:
         self.session_id = session_id
         self.spec = spec
         self.device = device
+        self.strategy = strategy
         self.created_at = time.time()
         self.map = SurfaceMap(
             voxel_size, MAX_POINTS_PER_VOXEL, device, origin=spec.bounds.min, max_points=MAX_MAP_POINTS
@@ -126,7 +130,7 @@ class SessionState:
         if self.current_pose is None:
             return here, here
         before = self.current_pose[:3, 3]
-        reach = 1.5 * max_move_length(self.spec.action_space)
+        reach = 1.5 * self.spec.action_space.max_move_length
         return (before if np.linalg.norm(here - before) <= reach else here), here
 
     def _remember_seq(self, seq: int) -> None:
@@ -145,25 +149,41 @@ class SessionState:
             n_frames=self.n_frames,
         )
 
-    def plan(self, params: PlanParams, return_beams: bool = False) -> PlanResult:
-        """Ask the session's strategy for a trajectory from the current pose.
+    def view(self) -> SessionView:
+        """What a strategy reads of this session (it needs at least one frame)."""
+        return SessionView(
+            spec=self.spec,
+            camera_poses=tuple(self.camera_poses),
+            map=self.map,
+            proxies=self.proxies,
+            occupancy=self.occupancy,
+            refused_segments=tuple(self.refused_segments),
+            collision_radius=self.collision_radius,
+            first_plan_gain=self.first_plan_gain,
+            n_plans=self.n_plans,
+            rng_state=self.rng.bit_generator.state,
+        )
 
-        If the strategy fails, the random generator is rewound so the session is as it was.
-        """
+    def plan(self, params: PlanParams, return_beams: bool = False) -> PlanResult:
+        """Ask the session's strategy for a trajectory from the current pose, then apply the
+        strategy's update; a strategy that raises leaves the session as it was."""
         if self.current_pose is None:
             raise ServiceError(
                 ErrorCode.FAILED_PRECONDITION, "plan needs at least one observe: the current pose is unknown"
             )
-        rng_state = self.rng.bit_generator.state
-        try:
-            result = STRATEGIES[self.spec.strategy](self, params, return_beams)
-        except BaseException:
-            self.rng.bit_generator.state = rng_state
-            raise
+        outcome = self.strategy(self.view(), params, return_beams)
+        self.apply(outcome.update)
+        return outcome.result
+
+    def apply(self, update: PlanUpdate) -> None:
+        """The one place a plan changes the session: the generator's draws, the reference of
+        'explored', the move the robot was sent (read by the next frame), the plan count."""
+        if update.rng_state is not None:
+            self.rng.bit_generator.state = update.rng_state
+        if self.first_plan_gain is None and update.first_plan_gain is not None:
+            self.first_plan_gain = update.first_plan_gain
+        self._last_plan = update.sent
         self.n_plans += 1
-        start = self.current_pose[:3, 3]
-        self._last_plan = (start.copy(), result.poses[0, :3, 3].copy()) if len(result.actions) else None
-        return result
 
     def _learn_refused_move(self, pose: np.ndarray) -> None:
         """A new frame taken where the last plan started, although that plan's first move was a

@@ -1,33 +1,28 @@
 """Planning strategies (DESIGN §7), chosen per session by name.
 
-A strategy is a function ``plan(state, params, return_beams) -> PlanResult``: it reads the session
-state (current pose, surface map, proxies, seeded generator ``state.rng``), changes nothing but the
-generator (and ``first_plan_gain``, the reference of the explored status), and returns a trajectory
-of poses reachable from the current pose by the session's action space. It never raises for a scene it cannot plan in: it returns a status and a reason instead.
-Register a new strategy by adding it to :data:`STRATEGIES`.
+Each is a :data:`~magician.service.session_view.Strategy`: it reads a session view and returns a
+trajectory of poses reachable from the current pose by the session's action space, with the update
+the session applies. Register a new strategy by adding it to :data:`STRATEGIES` and its name to
+``magician.schemas.STRATEGY_NAMES``; the dispatcher hands a session its strategy when it creates it.
 """
 
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any
 
 import numpy as np
 
-from magician.schemas import Beam, PlanParams, PlanResult, PlanStats, PlanStatus
+from magician.schemas import Beam, PlanParams, PlanStats, PlanStatus
 
 from .frontier import frontier_path, frontier_reach
 from .gaussians import build_gaussians
 from .pipeline import collision_checker, plan_beam_search
-from .trajectory import plan_result, snap_to_space, visited_keys
-
-if TYPE_CHECKING:
-    from .session_state import SessionState
-
-Strategy = Callable[["SessionState", PlanParams, bool], PlanResult]
+from .plan_reply import plan_outcome, visited_keys
+from .session_view import PlanOutcome, SessionView, Strategy
 
 
-def plan_random(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
+def plan_random(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
     """Random walk: ``horizon`` uniformly random valid moves from the current pose.
 
     A move is valid when the action space allows it and its segment keeps the collision radius
@@ -35,9 +30,10 @@ def plan_random(state: "SessionState", params: PlanParams, return_beams: bool = 
     baseline has no gain model. The only beam is the trajectory itself.
     """
     start = time.perf_counter()
-    space = state.spec.action_space
-    checker = collision_checker(state)
-    node: Any = snap_to_space(space, state.current_pose)
+    space = view.spec.action_space
+    checker = collision_checker(view)
+    rng = view.rng()
+    node: Any = space.snap(view.current_pose)
     poses: list[np.ndarray] = []
     actions: list[str] = []
     n_candidates = 0
@@ -49,44 +45,45 @@ def plan_random(state: "SessionState", params: PlanParams, return_beams: bool = 
         if not moves:
             break
         n_candidates += len(moves)
-        action, node = moves[int(state.rng.integers(len(moves)))]
+        action, node = moves[int(rng.integers(len(moves)))]
         poses.append(space.pose(node))
         actions.append(action)
     gains = [0.0] * len(actions)
     elapsed = time.perf_counter() - start
     stats = PlanStats(time_s=elapsed, stage_times_s={"search": elapsed}, n_candidates=n_candidates)
     if not actions:
-        return plan_result(
-            state, params, poses, actions, gains, stats,
+        return plan_outcome(
+            view, params, poses, actions, gains, stats,
             status=PlanStatus.NO_FREE_MOVE,
             reason=f"the action space offers no move from {node}",
+            rng_state=rng.bit_generator.state,
         )
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
-    return plan_result(state, params, poses, actions, gains, stats, beams=beams)
+    return plan_outcome(view, params, poses, actions, gains, stats, beams=beams, rng_state=rng.bit_generator.state)
 
 
-def plan_magician(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
+def plan_magician(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
     """MAGICIAN: beam search over the Imagined-Gaussian coverage gain (N_b x N_d from params)."""
-    return plan_beam_search(state, params, return_beams)
+    return plan_beam_search(view, params, return_beams)
 
 
-def plan_greedy(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
+def plan_greedy(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
     """Greedy next-best view on the same gain: N_b = N_d = 1 whatever the params say."""
-    return plan_beam_search(state, params, return_beams, greedy=True)
+    return plan_beam_search(view, params, return_beams, greedy=True)
 
 
-def plan_frontier(state: "SessionState", params: PlanParams, return_beams: bool = False) -> PlanResult:
+def plan_frontier(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
     """Frontier-based exploration: the moves to the nearest reachable pose that sees a frontier."""
     start = time.perf_counter()
-    space = state.spec.action_space
-    gaussians = build_gaussians(state.proxies, state.occupancy.predict(state.proxies))
-    checker = collision_checker(state, gaussians)
+    space = view.spec.action_space
+    gaussians = build_gaussians(view.proxies, view.occupancy.predict(view.proxies))
+    checker = collision_checker(view, gaussians)
     t_map = time.perf_counter()
-    visited = visited_keys(space, state.camera_poses)
+    visited = visited_keys(space, view.camera_poses)
     status, states, actions, n_frontier = frontier_path(
-        space, snap_to_space(space, state.current_pose), state.proxies, checker, state.spec.planning_camera,
-        frontier_reach(space, state.spec.sensor_range), visited,
-        np.array([pose[:3, 3] for pose in state.camera_poses]),
+        space, space.snap(view.current_pose), view.proxies, checker, view.spec.planning_camera,
+        frontier_reach(space, view.spec.sensor_range), visited,
+        np.array([pose[:3, 3] for pose in view.camera_poses]),
     )
     states, actions = states[: params.horizon], actions[: params.horizon]
     poses = [space.pose(s) for s in states]
@@ -97,13 +94,13 @@ def plan_frontier(state: "SessionState", params: PlanParams, return_beams: bool 
     if status == "explored":
         reason = ("no frontier left between seen-free and unknown space" if n_frontier == 0 else
                   f"{n_frontier} frontier points left, but no reachable pose the robot has not been at sees one")
-        return plan_result(state, params, poses, actions, gains, stats, status=PlanStatus.EXPLORED, reason=reason)
+        return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.EXPLORED, reason=reason)
     if status == "no_free_move":
-        return plan_result(state, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE,
-                           reason="every translation from here passes too close to a mapped obstacle")
+        return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE,
+                            reason="every translation from here passes too close to a mapped obstacle")
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
-    return plan_result(state, params, poses, actions, gains, stats,
-                       reason=f"nearest of {n_frontier} frontier points is {len(actions)} moves away", beams=beams)
+    return plan_outcome(view, params, poses, actions, gains, stats,
+                        reason=f"nearest of {n_frontier} frontier points is {len(actions)} moves away", beams=beams)
 
 
 STRATEGIES: dict[str, Strategy] = {
@@ -112,4 +109,4 @@ STRATEGIES: dict[str, Strategy] = {
     "frontier": plan_frontier,
     "random": plan_random,
 }
-"""Strategy name -> plan function (DESIGN §7)."""
+"""Strategy name -> plan function (DESIGN §7), one for each of ``STRATEGY_NAMES``."""

@@ -22,14 +22,13 @@ _CELL_LIMIT = _OFFSET  # |cell| must stay below this on every axis
 class SurfaceMap:
     """Surface points hashed into cubic voxels of edge ``voxel_size`` metres.
 
-    Parameters
-    ----------
-    voxel_size: voxel edge, metres.
-    max_points_per_voxel: cap on the points a voxel keeps.
-    device: torch device of the stored tensors.
-    origin: world point (metres) of the corner of voxel (0, 0, 0); keys reach
-        ``2**20 * voxel_size`` metres either side of it.
-    max_points: cap on the whole map; points beyond it are dropped (``None``: no cap).
+    Args:
+        voxel_size: voxel edge, metres.
+        max_points_per_voxel: cap on the points a voxel keeps.
+        device: torch device of the stored tensors.
+        origin: world point (metres) of the corner of voxel (0, 0, 0); keys reach
+            ``2**20 * voxel_size`` metres either side of it.
+        max_points: cap on the whole map; points beyond it are dropped (``None``: no cap).
     """
 
     def __init__(

@@ -7,6 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
+from magician.schemas import DEFAULT_ENDPOINT, STRATEGY_NAMES
 from magician.schemas.keys import check_name
 
 log = logging.getLogger("magician.simulator")
@@ -14,7 +15,7 @@ log = logging.getLogger("magician.simulator")
 
 def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
     """Arguments shared by ``magician-sim run`` and ``magician demo``."""
-    from .scenes import BUILTIN_SCENES
+    from .scenes.library import BUILTIN_SCENES
 
     parser.add_argument("--scene", default="castle",
                         help=f"built-in scene name ({', '.join(sorted(BUILTIN_SCENES))}), the path of any OBJ/GLB/PLY/STL mesh, or a MACARONS / "
@@ -23,7 +24,7 @@ def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
                         help="up axis of a mesh file; many OBJ and all glTF files are Y-up (default: %(default)s)")
     parser.add_argument("--spec", default=None,
                         help="scene spec JSON (bounds, camera box, grid, starts); generated when absent")
-    parser.add_argument("--strategy", default="magician", choices=("magician", "greedy", "frontier", "random"),
+    parser.add_argument("--strategy", default="magician", choices=STRATEGY_NAMES,
                         help="planner strategy for the session (default: %(default)s)")
     parser.add_argument("--steps", type=int, default=steps, help="moves in the episode (default: %(default)s)")
     parser.add_argument("--start", type=int, default=0, help="index of the scene's start pose (default: %(default)s)")
@@ -41,6 +42,8 @@ def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .scenes import spec as defaults
+
     parser = argparse.ArgumentParser(
         prog="magician-sim",
         description="Ray-cast robot simulator for the MAGICIAN planner service. It renders depth from a "
@@ -51,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run one closed-loop episode against a daemon",
                          description="Run one closed-loop episode and write result.json and episode.png.")
     add_episode_arguments(run, steps=100)
-    run.add_argument("--connect", default="tcp/127.0.0.1:7447", help="daemon endpoint (default: %(default)s)")
+    run.add_argument("--connect", default=DEFAULT_ENDPOINT, help="daemon endpoint (default: %(default)s)")
     run.add_argument("--planner", default="default", help="planner name of the daemon (default: %(default)s)")
     run.add_argument("--out", default="runs/episode", help="output folder (default: %(default)s)")
     run.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the daemon (default: %(default)s)")
@@ -70,14 +73,14 @@ def build_parser() -> argparse.ArgumentParser:
     spec.add_argument("--robot", choices=("drone", "planar"), default=None,
                       help="generate a spec for this robot: drone grid around the scene, or a wheeled robot on "
                       "the free floor of an indoor mesh")
-    spec.add_argument("--clearance", type=float, default=0.5, help="drone: metres kept from surfaces (default: %(default)s)")
+    spec.add_argument("--clearance", type=float, default=defaults.DRONE_CLEARANCE, help="drone: metres kept from surfaces (default: %(default)s)")
     spec.add_argument("--camera-height", type=float, default=None,
                       help="planar: camera z in the world, metres (default: floor height + 1.2)")
-    spec.add_argument("--robot-radius", type=float, default=0.3,
+    spec.add_argument("--robot-radius", type=float, default=defaults.PLANAR_ROBOT_RADIUS,
                       help="planar: metres the camera centre keeps from surfaces along every move (default: %(default)s)")
-    spec.add_argument("--step", type=float, default=0.5, help="planar: forward move, metres (default: %(default)s)")
-    spec.add_argument("--turn-deg", type=float, default=30.0, help="planar: turn angle, degrees (default: %(default)s)")
-    spec.add_argument("--pitch-deg", type=float, default=0.0, help="planar: camera elevation, degrees (default: %(default)s)")
+    spec.add_argument("--step", type=float, default=defaults.PLANAR_STEP, help="planar: forward move, metres (default: %(default)s)")
+    spec.add_argument("--turn-deg", type=float, default=defaults.PLANAR_TURN_DEG, help="planar: turn angle, degrees (default: %(default)s)")
+    spec.add_argument("--pitch-deg", type=float, default=defaults.PLANAR_PITCH_DEG, help="planar: camera elevation, degrees (default: %(default)s)")
     for p in (run, spec):
         p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
     return parser
@@ -86,7 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
 def prepare_scene(args):
     """Load the scene and its visible-surface ground truth (computed once, then cached)."""
     from .ground_truth import visible_surface
-    from .scenes import load_scene
+    from .scenes.library import load_scene
 
     scene = load_scene(args.scene, up_axis=args.up_axis, seed=args.seed, spec_path=args.spec)
     n_starts = scene.spec.n_starts
@@ -136,28 +139,12 @@ def episode_rows(result, scene) -> list[tuple[str, str]]:
     ]
 
 
-def _scene_mesh(name: str, up_axis: str, seed: int):
-    """(scene name, Z-up mesh) of a built-in scene, a MACARONS folder or a mesh file; no spec."""
-    from .macarons import is_macarons_folder, load_macarons_scene
-    from .scenes import BUILTIN_SCENES, load_mesh
-
-    if name in BUILTIN_SCENES:
-        return name, BUILTIN_SCENES[name](seed)
-    if is_macarons_folder(name):
-        scene = load_macarons_scene(name)
-        return scene.name, scene.mesh
-    if not Path(name).is_file():
-        raise ValueError(f"{name!r} is neither a built-in scene ({', '.join(sorted(BUILTIN_SCENES))}), "
-                         "a mesh file nor a MACARONS scene folder")
-    return Path(name).stem, load_mesh(name, up_axis=up_axis)
-
-
 def write_spec(args) -> int:
     """``magician-sim spec``: print or write the scene's spec (generated afresh with ``--robot``)."""
     import json
 
-    from .scene_spec import auto_spec
-    from .scenes import load_scene
+    from .scenes.library import load_scene, scene_mesh
+    from .scenes.spec import auto_spec
 
     if args.scene_path and args.scene and args.scene_path != args.scene:
         raise SystemExit(f"two scenes given: {args.scene_path!r} and --scene {args.scene!r}")
@@ -166,7 +153,7 @@ def write_spec(args) -> int:
         if args.robot is None:
             spec = load_scene(name, up_axis=args.up_axis, seed=args.seed).spec
         else:
-            scene_name, mesh = _scene_mesh(name, args.up_axis, args.seed)
+            scene_name, mesh = scene_mesh(name, args.up_axis, args.seed)
             spec = auto_spec(mesh, scene_name, seed=args.seed, clearance=args.clearance, robot=args.robot,
                              camera_height=args.camera_height, robot_radius=args.robot_radius, step=args.step,
                              turn_deg=args.turn_deg, pitch_deg=args.pitch_deg)

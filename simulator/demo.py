@@ -9,40 +9,12 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
-import socket
-import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Optional
 
 from .cli import add_episode_arguments, episode_config, episode_rows, prepare_scene, write_outputs
-
-
-def free_loopback_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def start_daemon(endpoint: str, planner: str, device: str, log_path: Path, env: Optional[dict] = None) -> subprocess.Popen:
-    """``magician-service`` as a child process logging to ``log_path``; ``env`` replaces the
-    inherited environment (e.g. to pin the daemon's torch threads)."""
-    cmd = [sys.executable, "-m", "magician.service", "--listen", endpoint, "--planner", planner, "--device", device]
-    with open(log_path, "w") as log:  # the child keeps its own copy of the descriptor
-        return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env)
-
-
-def stop_daemon(process: subprocess.Popen, timeout: float = 10.0) -> int:
-    if process.poll() is None:
-        process.send_signal(signal.SIGTERM)
-        try:
-            process.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-    return process.returncode
+from .daemon import loopback_endpoint, start_daemon, stop_daemon
 
 
 def run_demo(args) -> int:
@@ -54,7 +26,7 @@ def run_demo(args) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    endpoint = loopback_endpoint()
     planner = f"demo-{os.getpid()}"
     print(f"[demo] starting magician-service on {endpoint} (planner '{planner}', log {out / 'service.log'})")
     daemon = start_daemon(endpoint, planner, args.device, out / "service.log")

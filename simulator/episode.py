@@ -20,13 +20,14 @@ from typing import Optional
 import numpy as np
 
 from magician.client import PlannerClient
-from magician.schemas import ActionSpace, PlannerOptions, PlanParams, SessionSpec, depth_to_points, snap_to_space
+from magician.schemas import ActionSpace, PlannerOptions, PlanParams, SessionSpec, depth_to_points
 
 from .metrics import CoverageTracker, auc, final_coverage
 from .novel_views import NovelViews
 from .pose_noise import PoseNoise
-from .scenes import Scene
-from .sensor import DepthSensor, RayCaster
+from .rig import Rig, simulator_for
+from .scenes.mesh import Scene
+from .sensor import DepthSensor
 
 
 @dataclass
@@ -79,12 +80,13 @@ class EpisodeResult:
 def session_spec_for(scene: Scene, config: EpisodeConfig, sensor: DepthSensor) -> SessionSpec:
     """The session the simulator opens: bounds and action space from the scene spec, our sensor."""
     defaults = PlanParams()
-    horizon = config.horizon or defaults.horizon
-    params = PlanParams(
-        beam_width=config.beam_width or defaults.beam_width,
+    horizon = config.horizon or defaults.horizon  # 0 means "the planner's", as None does
+    params = defaults.merged(
+        beam_width=config.beam_width or None,
         horizon=horizon,
+        # more moves per plan than it looks ahead is clamped to the look-ahead, not an error
         execute_steps=min(config.execute_steps or defaults.execute_steps, horizon),
-        explored_fraction=defaults.explored_fraction if config.explored_fraction is None else config.explored_fraction,
+        explored_fraction=config.explored_fraction,
     )
     return SessionSpec(
         bounds=scene.spec.bounds,
@@ -98,6 +100,78 @@ def session_spec_for(scene: Scene, config: EpisodeConfig, sensor: DepthSensor) -
         planner=PlannerOptions(proxy_density=config.proxy_density or 1.0),
         label=f"{scene.name} start {config.start} {config.strategy}",
     )
+
+
+class _EpisodeLoop:
+    """One running episode inside its session: the robot's true pose and what was recorded so far.
+
+    Every frame is captured at the true pose and sent with the pose the planner is told (noisy
+    or not); coverage is scored on the true one.
+    """
+
+    def __init__(self, session, rig: Rig, tracker: CoverageTracker, noise: PoseNoise, space: ActionSpace,
+                 config: EpisodeConfig, pose: np.ndarray):
+        self.session, self.rig, self.tracker, self.noise, self.space, self.config = session, rig, tracker, noise, space, config
+        self.pose = pose
+        self.poses: list[np.ndarray] = [pose]
+        self.actions: list[str] = []
+        self.statuses: list[str] = []
+        self.plan_times: list[float] = []
+        self.observe_times: list[float] = []
+        self.coverage = [self.capture()]
+
+    def capture(self) -> float:
+        """Render at the true pose, send the frame, and return the coverage after it."""
+        sensor, pose = self.rig.sensor, self.pose
+        depth = sensor.render(pose)
+        t0 = time.perf_counter()
+        self.session.observe(depth, self.noise(pose), timeout=self.config.observe_timeout)
+        self.observe_times.append(time.perf_counter() - t0)
+        return self.tracker.update(depth_to_points(depth, sensor.intrinsics, pose, sensor.max_range))
+
+    def done(self) -> bool:
+        """The step budget is spent (the first frame is step 0)."""
+        return len(self.coverage) > self.config.steps
+
+    def step(self, bar) -> None:
+        """One plan, and as many of its moves as the robot executes (at least one step of the budget)."""
+        t0 = time.perf_counter()
+        plan = self.session.plan(timeout=self.config.plan_timeout)
+        self.plan_times.append(time.perf_counter() - t0)
+        self.statuses.append(plan.status.value)
+        if len(plan.actions) == 0:
+            # Nothing to execute: the robot holds still; the budget still runs out. ("explored"
+            # with moves is advice that the robot may stop; the protocol spends the whole
+            # budget, so the episode goes on with the plan's moves.)
+            self.coverage.append(self.coverage[-1])
+            self.poses.append(self.pose)
+            self.actions.append(f"hold:{plan.status.value}")
+            bar.update(1)
+            return
+        for action in plan.actions[: plan.execute_steps]:
+            if self.done():
+                break
+            moved = self._execute(action)
+            bar.update(1)
+            if not moved:
+                break  # the rest of the plan started from a pose we did not reach: replan
+        bar.set_postfix(coverage=f"{self.coverage[-1]:.3f}")
+
+    def _execute(self, action: str) -> bool:
+        """Try one planned move from the true pose; sense where the robot stands afterwards."""
+        robot = self.rig.robot
+        target = execute_action(self.space, self.pose, action)
+        if target is None:
+            robot.refused_moves += 1  # the action does not exist at the true pose (noise misled the plan)
+        moved = target is not None and robot.try_move(self.pose, target)
+        if moved:
+            self.pose = target
+        # A real robot keeps sensing where it stands; after a refusal the new frame also tells the
+        # planner that the move was refused.
+        self.actions.append(action if moved else f"refused:{action}")
+        self.coverage.append(self.capture())
+        self.poses.append(self.pose)
+        return moved
 
 
 def run_episode(
@@ -116,70 +190,24 @@ def run_episode(
 
     t_begin = time.perf_counter()
     spec = scene.spec
-    caster = RayCaster(scene.mesh)  # one BVH shared by the sensor and the robot's safety layer
-    sensor = DepthSensor(scene.mesh, max_range=spec.sensor_range, caster=caster)
-    robot = spec.make_robot(scene.mesh, caster=caster)
+    rig = simulator_for(scene)  # one BVH shared by the sensor and the robot's safety layer
     tracker = CoverageTracker(gt_points, spec.coverage_epsilon)
-    session_spec = session_spec_for(scene, config, sensor)
-    space = session_spec.action_space
+    session_spec = session_spec_for(scene, config, rig.sensor)
     # Seeded by (seed, start): reproducible, and the same for every strategy on the same start.
     noise = PoseNoise(config.pose_noise_m, config.pose_noise_deg, seed=(config.seed, config.start))
 
-    pose = spec.start_pose(config.start)
-    poses, actions, statuses = [pose], [], []
-    plan_times, observe_times = [], []
-
     with client.create_session(session_spec) as session:
-
-        def capture() -> float:
-            depth = sensor.render(pose)
-            t0 = time.perf_counter()
-            session.observe(depth, noise(pose), timeout=config.observe_timeout)
-            observe_times.append(time.perf_counter() - t0)
-            return tracker.update(depth_to_points(depth, sensor.intrinsics, pose, spec.sensor_range))
-
-        coverage = [capture()]
+        loop = _EpisodeLoop(session, rig, tracker, noise, session_spec.action_space, config, spec.start_pose(config.start))
         bar = tqdm(total=config.steps, desc=f"{scene.name}/{config.strategy}/start{config.start}",
                    disable=not progress, unit="step", leave=False)
-        while len(coverage) <= config.steps:
-            t0 = time.perf_counter()
-            plan = session.plan(timeout=config.plan_timeout)
-            plan_times.append(time.perf_counter() - t0)
-            statuses.append(plan.status.value)
-            if len(plan.actions) == 0:
-                # Nothing to execute: the robot holds still; the budget still runs out. ("explored"
-                # with moves is advice that the robot may stop; the protocol spends the whole
-                # budget, so the episode goes on with the plan's moves.)
-                coverage.append(coverage[-1])
-                poses.append(pose)
-                actions.append(f"hold:{plan.status.value}")
-                bar.update(1)
-                continue
-            for action in plan.actions[: plan.execute_steps]:
-                if len(coverage) > config.steps:
-                    break
-                target = execute_action(space, pose, action)
-                if target is None:
-                    robot.refused_moves += 1  # the action does not exist at the true pose (noise misled the plan)
-                if target is not None and robot.try_move(pose, target):
-                    pose = target
-                    actions.append(action)
-                    coverage.append(capture())
-                else:
-                    # A real robot keeps sensing where it stands; the new frame also tells the
-                    # planner that the move was refused.
-                    actions.append(f"refused:{action}")
-                    coverage.append(capture())
-                poses.append(pose)
-                bar.update(1)
-                if actions[-1].startswith("refused:"):
-                    break  # the rest of the plan started from a pose we did not reach: replan
-            bar.set_postfix(coverage=f"{coverage[-1]:.3f}")
+        while not loop.done():
+            loop.step(bar)
         bar.close()
 
     extra = {"pose_noise_m": config.pose_noise_m, "pose_noise_deg": config.pose_noise_deg} if noise.enabled else {}
     if novel_views is not None:
         extra["novel_view_coverage"] = novel_views.coverage_of(tracker.covered)
+    coverage = loop.coverage
     return EpisodeResult(
         scene=scene.name,
         scene_hash=scene.hash,
@@ -190,17 +218,16 @@ def run_episode(
         coverage=[float(c) for c in coverage],
         auc=auc(coverage),
         final_coverage=final_coverage(coverage),
-        poses=[np.asarray(p).tolist() for p in poses],
-        actions=actions,
-        refused_moves=robot.refused_moves,
-        plan_statuses=statuses,
-        plan_times_s=plan_times,
-        observe_times_s=observe_times,
+        poses=[np.asarray(p).tolist() for p in loop.poses],
+        actions=loop.actions,
+        refused_moves=rig.robot.refused_moves,
+        plan_statuses=loop.statuses,
+        plan_times_s=loop.plan_times,
+        observe_times_s=loop.observe_times,
         wall_time_s=time.perf_counter() - t_begin,
         n_gt_points=int(len(gt_points)),
         extra=extra,
     )
-
 
 
 def execute_action(space: ActionSpace, T_wc: np.ndarray, action: str) -> Optional[np.ndarray]:
@@ -210,7 +237,7 @@ def execute_action(space: ActionSpace, T_wc: np.ndarray, action: str) -> Optiona
     Without pose noise this is exactly the pose the planner planned (both sides apply the same
     action space to the same pose); with noise the planner planned from the pose it was told.
     """
-    state = snap_to_space(space, T_wc)
+    state = space.snap(T_wc)
     for label, new_state in space.neighbours(state):
         if label == action:
             return space.pose(new_state)

@@ -32,9 +32,10 @@ from tqdm import tqdm
 
 from magician.schemas import DEFAULT_SENSOR_INTRINSICS, Intrinsics, depth_to_points
 
+from .rig import Rig
 from .robot import PlanarRobot, Robot
-from .scene_spec import SceneSpec, free_floor
-from .sensor import DepthSensor, RayCaster
+from .scenes.spec import SceneSpec, free_floor
+from .sensor import DepthSensor
 
 if TYPE_CHECKING:
     from .scenes import Scene
@@ -59,7 +60,7 @@ def accessible_poses(spec: SceneSpec, robot: Robot) -> np.ndarray:
     """Every pose the spec's robot can take, as seen by the ground truth, [N, 4, 4] float64.
 
     Drone: every free grid position x every orientation of the grid. Planar: the free floor
-    (:func:`~magician.simulator.scene_spec.free_floor`: ``robot_radius`` clear, a floor below) on
+    (:func:`~magician.simulator.scenes.spec.free_floor`: ``robot_radius`` clear, a floor below) on
     a grid of spacing ``step`` over the area at the camera height, restricted to the places the
     robot can drive to from a start, x ``360 / turn_deg`` (rounded up) headings at the spec's pitch.
     """
@@ -177,10 +178,9 @@ def compute_visible_surface(
     mesh: trimesh.Trimesh, spec: SceneSpec, intrinsics: Intrinsics, progress: bool = True, workers: Optional[int] = None
 ) -> np.ndarray:
     """Ground-truth points [M, 3] float32 of ``mesh`` seen from all accessible poses (no cache)."""
-    caster = RayCaster(mesh)
-    robot = spec.make_robot(mesh, caster=caster)
-    sensor = DepthSensor(mesh, intrinsics, max_range=spec.sensor_range, caster=caster)
-    poses = accessible_poses(spec, robot)
+    rig = Rig.of(mesh, spec, intrinsics)
+    sensor = rig.sensor
+    poses = accessible_poses(spec, rig.robot)
     if len(poses) == 0:
         where = "free floor place reachable from a start" if spec.robot == "planar" else "grid position"
         raise ValueError(f"scene {spec.name!r}: no {where} is collision-free, nothing can be seen")

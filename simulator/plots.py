@@ -8,7 +8,7 @@ from typing import Sequence
 import numpy as np
 
 
-def _footprint(ax, mesh, max_faces: int = 60_000) -> None:
+def draw_footprint(ax, mesh, max_faces: int = 60_000) -> None:
     """Draw the mesh from above, faces shaded by height (upward faces only, tallest on top)."""
     from matplotlib.collections import PolyCollection
 
@@ -41,7 +41,7 @@ def plot_episode(result, mesh, path: str | Path, bounds=None, camera_box=None) -
                title=f"{result.strategy}: AUC {result.auc:.3f}, final {result.final_coverage:.3f}")
     ax_cov.grid(alpha=0.3)
 
-    coll = _footprint(ax_top, mesh)
+    coll = draw_footprint(ax_top, mesh)
     fig.colorbar(coll, ax=ax_top, label="surface height (m)", shrink=0.8)
     poses = np.asarray(result.poses)
     xy = poses[:, :2, 3]

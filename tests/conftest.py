@@ -6,10 +6,7 @@ need to stop or freeze a daemon start their own with the ``spawn_daemon`` fixtur
 
 from __future__ import annotations
 
-import signal
-import socket
 import subprocess
-import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -19,16 +16,10 @@ import pytest
 
 from magician.client import PlannerClient, PlannerUnavailable
 from magician.schemas import Box, DroneGridSpace, Intrinsics, PlanarSpace, PlanParams, SessionSpec
+from magician.simulator import daemon as service_process
 
 SMALL_INTRINSICS = Intrinsics.from_vertical_fov(64, 48)
-STOP_TIMEOUT_S = 10.0
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+STOP_TIMEOUT_S = service_process.STOP_TIMEOUT_S
 
 
 @pytest.fixture(scope="session", autouse=True)
@@ -60,30 +51,19 @@ class Daemon:
 
     def stop(self) -> int:
         """SIGTERM, wait up to STOP_TIMEOUT_S, then SIGKILL; return the exit code seen."""
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                return self.process.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-                return -9999  # did not stop in time
-        return self.process.returncode
+        return service_process.stop_daemon(self.process, STOP_TIMEOUT_S, killed_code=-9999)  # -9999: did not stop in time
 
 
 def start_daemon(log_dir: Path, planner: str = "test", *args: str) -> Daemon:
     """Start ``magician-service`` on a free port and wait until its liveliness token is seen."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    endpoint = service_process.loopback_endpoint()
     log_dir.mkdir(parents=True, exist_ok=True)
-    with open(log_dir / "stdout.txt", "wb") as out, open(log_dir / "stderr.txt", "wb") as err:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "magician.service", "--listen", endpoint, "--planner", planner, "--device", "cpu", *args],
-            stdout=out, stderr=err, stdin=subprocess.DEVNULL,
-        )
+    process = service_process.start_daemon(endpoint, planner, "cpu", log_dir / "stdout.txt",
+                                           stderr_path=log_dir / "stderr.txt", extra_args=args)
     daemon = Daemon(endpoint=endpoint, planner=planner, process=process, log_dir=log_dir)
     with PlannerClient(endpoint, planner=planner, timeout=5.0) as probe:
         try:
-            probe.wait_until_ready(timeout=60.0)
+            service_process.wait_until_ready(probe, 60.0, process)
         except PlannerUnavailable:
             process.kill()
             process.wait()
@@ -116,7 +96,7 @@ def spawn_daemon(tmp_path):
 @pytest.fixture
 def unused_endpoint() -> str:
     """A loopback endpoint nothing listens on."""
-    return f"tcp/127.0.0.1:{free_port()}"
+    return service_process.loopback_endpoint()
 
 
 @pytest.fixture(scope="session")

@@ -147,6 +147,9 @@ CASES = [
     Case("execute_steps beyond horizon", "plan",
          lambda ctx: pk({"protocol_version": PROTOCOL_VERSION, "horizon": 2, "execute_steps": 3}),
          ErrorCode.INVALID_ARGUMENT, "cannot exceed horizon"),
+    Case("discount out of range", "plan",
+         lambda ctx: pk({"protocol_version": PROTOCOL_VERSION, "discount": 1.5}),
+         ErrorCode.INVALID_ARGUMENT, "discount: Input should be less than or equal to 1"),
     Case("unknown session procedure", "fly", lambda ctx: pk({}),
          ErrorCode.UNIMPLEMENTED, "unknown session procedure 'fly'"),
     Case("planner procedure on a session key", "health", lambda ctx: pk({}),
@@ -247,23 +250,25 @@ def test_key_of_another_planner_is_invalid_argument():
     assert not ok and unpack(raw)["code"] == "invalid_argument"
 
 
-def test_failing_strategy_is_internal_and_leaves_the_session_as_it_was(small_spec, frame, monkeypatch):
+def test_failing_strategy_is_internal_and_leaves_the_session_as_it_was(small_spec, frame):
+    random_walk = STRATEGIES["random"]
+    failing = [True]
+
+    def flaky(view, params, return_beams):
+        outcome = random_walk(view, params, return_beams)  # draws random numbers, then fails
+        if failing[0]:
+            raise RuntimeError("strategy bug")
+        return outcome
+
     spec = small_spec()
-    dispatcher = Dispatcher("inproc", "cpu")
+    dispatcher = Dispatcher("inproc", "cpu", strategies={**STRATEGIES, "random": flaky})
     sid = _ok(dispatcher, procedure_key("inproc", "create_session"), CreateSessionRequest(spec=spec))["session_id"]
     depth, pose = frame(spec)
     _ok(dispatcher, session_key("inproc", sid, "observe"), ObserveRequest(seq=0, depth=depth, pose=pose))
     plan_key = session_key("inproc", sid, "plan")
-    random_walk = STRATEGIES["random"]
-
-    def broken(state, params, return_beams):
-        random_walk(state, params, return_beams)  # consumes random numbers, then fails
-        raise RuntimeError("strategy bug")
-
-    monkeypatch.setitem(STRATEGIES, "random", broken)
     ok, raw = dispatcher.handle(plan_key, pack(PlanRequest()))
     assert not ok and unpack(raw)["code"] == "internal" and "strategy bug" in unpack(raw)["message"]
-    monkeypatch.setitem(STRATEGIES, "random", random_walk)
+    failing[0] = False
 
     plan = _ok(dispatcher, plan_key, PlanRequest())
     assert plan["plan_index"] == 0  # the failed plan was not counted

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from magician.simulator import report, report_rows, report_tables
-from magician.simulator.bench_config import (
+from magician.simulator.bench import report, report_rows, report_tables
+from magician.simulator.bench.config import (
     SUITES,
     BenchConfigError,
     PlannerSettings,
@@ -348,7 +348,7 @@ def test_a_failed_run_is_listed_not_averaged_and_a_later_success_supersedes_it()
 
 
 def test_a_torn_last_line_is_skipped_and_the_next_row_starts_a_fresh_line(tmp_path):
-    from magician.simulator.bench import ResultStore
+    from magician.simulator.bench.runner import ResultStore
 
     path = tmp_path / "results.jsonl"
     path.write_text(json.dumps(HAND_MADE[0]) + "\n" + '{"key": "torn", "sc')

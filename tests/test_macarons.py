@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from magician.simulator.macarons import MACARONS_TO_Z_UP, load_macarons_scene
+from magician.simulator.scenes.macarons import MACARONS_TO_Z_UP, load_macarons_scene
 from magician.simulator.scenes import load_scene
 
 # A Y-up box, x -1..3, y 0..2 (up), z -3..3 settings units, on the ground y = 0.

@@ -10,8 +10,8 @@ import pytest
 import trimesh
 from scipy import ndimage
 
-from magician.simulator.procedural import PartsScene, mesh_part, ring
-from magician.simulator.procedural_indoor import LEVELS, indoor_floor
+from magician.simulator.scenes.procedural import PartsScene, mesh_part, ring
+from magician.simulator.scenes.procedural_indoor import LEVELS, indoor_floor
 from magician.simulator.scenes import BUILTIN_SCENES, PROCEDURAL_SCENES, castle_scene, load_scene, mesh_hash
 
 NAMES = sorted(PROCEDURAL_SCENES)

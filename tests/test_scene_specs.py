@@ -15,7 +15,7 @@ from magician.simulator.episode import EpisodeConfig, execute_action, run_episod
 from magician.simulator.ground_truth import accessible_poses, visible_surface
 from magician.simulator.pose_noise import PoseNoise
 from magician.simulator.robot import PlanarRobot, segment_triangle_distance
-from magician.simulator.scene_spec import PlanarRobotSpec, SceneSpec, auto_spec, floor_height
+from magician.simulator.scenes.spec import PlanarRobotSpec, SceneSpec, auto_spec, floor_height
 from magician.simulator.scenes import Scene, load_scene, mesh_hash
 
 CAMERA_HEIGHT, RADIUS = 1.2, 0.3
@@ -364,7 +364,7 @@ def test_negative_pose_noise_is_rejected():
 def test_execute_action_reaches_the_planned_pose_from_the_true_state(room_spec):
     space = room_spec.action_space()
     start = room_spec.start_pose(0)
-    for label, state in space.neighbours(space.state_of(start)):
+    for label, state in space.neighbours(space.snap(start)):
         assert np.array_equal(execute_action(space, start, label), space.pose(state))
     assert execute_action(space, start, "jump") is None
 

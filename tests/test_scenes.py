@@ -12,7 +12,7 @@ from magician.schemas import Box
 from magician.simulator import ground_truth
 from magician.simulator.ground_truth import default_cache_dir, visible_surface
 from magician.simulator.robot import Robot
-from magician.simulator.scene_spec import SceneSpec, auto_spec
+from magician.simulator.scenes.spec import SceneSpec, auto_spec
 from magician.simulator.scenes import BUILTIN_SCENES, Scene, castle_scene, load_mesh, load_scene, mesh_hash
 from magician.simulator.sensor import DepthSensor
 

@@ -16,6 +16,7 @@ from magician.schemas import (
     ObserveRequest,
     PlanarSpace,
     PlanParams,
+    PlanRequest,
     alive_key,
     check_rigid,
     depth_to_points,
@@ -24,7 +25,6 @@ from magician.schemas import (
     procedure_key,
     queryable_key,
     session_key,
-    status_key,
 )
 
 BOX = Box(min=(0.0, 0.0, 0.0), max=(10.0, 10.0, 6.0))
@@ -138,7 +138,6 @@ def test_keys_are_built_and_parsed_back():
     assert procedure_key("p1", "health") == "magician/p1/@v1/health"
     assert session_key("p1", "s-9", "observe") == "magician/p1/@v1/sessions/s-9/observe"
     assert alive_key("p1") == "magician/p1/@v1/alive"
-    assert status_key("p1") == "magician/p1/@v1/status"
     assert queryable_key("p1") == "magician/p1/@v1/**"
     parsed = parse_key("magician/p1/@v1/sessions/s-9/observe")
     assert (parsed.planner, parsed.session_id, parsed.procedure) == ("p1", "s-9", "observe")
@@ -199,7 +198,7 @@ def test_grid_pose_snaps_back_to_its_index():
     for index in [(0, 0, 0, 0, 0), (4, 4, 2, 4, 9), (2, 1, 1, 3, 6)]:
         T = GRID.pose(index)
         assert GRID.camera_box.contains(T[:3, 3])
-        assert GRID.nearest_index(T) == index
+        assert GRID.snap(T) == index
 
 
 # ---------------------------------------------------------------- planar
@@ -223,7 +222,7 @@ def test_planar_forward_is_refused_at_the_area_edge():
 def test_planar_pose_is_at_camera_height_and_state_round_trips():
     T = PLANAR.pose((2.0, 3.0, math.pi / 2))
     assert T[2, 3] == pytest.approx(1.2)
-    np.testing.assert_allclose(PLANAR.state_of(T), (2.0, 3.0, math.pi / 2), atol=1e-12)
+    np.testing.assert_allclose(PLANAR.snap(T), (2.0, 3.0, math.pi / 2), atol=1e-12)
 
 
 # ---------------------------------------------------------------- plan parameters
@@ -233,3 +232,20 @@ def test_execute_steps_cannot_exceed_horizon():
     assert PlanParams(horizon=5, execute_steps=5).execute_steps == 5
     with pytest.raises(ValidationError, match="cannot exceed horizon"):
         PlanParams(horizon=3, execute_steps=4)
+
+
+# ---------------------------------------------------------------- plan parameters
+
+
+def test_a_plan_request_can_override_every_plan_parameter_within_the_same_limits():
+    assert set(PlanParams.model_fields) < set(PlanRequest.model_fields)
+    request = PlanRequest(discount=0.5, horizon=4)
+    assert request.overrides() == {"discount": 0.5, "horizon": 4}
+    merged = PlanParams().merged(**request.overrides())
+    assert (merged.discount, merged.horizon, merged.beam_width) == (0.5, 4, PlanParams().beam_width)
+    for bad in ({"discount": 0.0}, {"discount": 1.5}, {"horizon": 0}, {"beam_width": 257}, {"explored_fraction": -0.1}):
+        with pytest.raises(ValidationError):
+            PlanRequest(**bad)
+    with pytest.raises(ValidationError, match="cannot exceed horizon"):
+        PlanParams(horizon=3).merged(execute_steps=5)
+    assert PlanParams().merged(horizon=None) == PlanParams()

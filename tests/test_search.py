@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from magician.schemas import Box, DroneGridSpace, PlanarSpace
+from magician.schemas import Box, DroneGridSpace, PlanarSpace, RobotSpace, pose_from_angles
 from magician.service.collision import CollisionChecker
 from magician.service.gain import ViewEffect
-from magician.service.search import beam_search, state_key
+from magician.service.search import beam_search
 
 # A corridor of 7 positions along x, one orientation: moves are x+ and x- only.
 LINE = DroneGridSpace(camera_box=Box(min=(0, 0, 0), max=(7, 1, 1)), nx=7, ny=1, nz=1, n_elevation=1, n_azimuth=1)
@@ -22,7 +22,7 @@ def table_evaluator(space, gains: dict, counter: list):
         counter.append(len(poses))
         out = []
         for pose in poses:
-            ix = space.nearest_index(pose)[0]
+            ix = space.snap(pose)[0]
             g = torch.tensor([ix])
             out.append(ViewEffect(g, torch.tensor([float(gains.get(ix, 0.0))]), g))
         return out
@@ -47,7 +47,7 @@ def test_beam_finds_the_two_step_plan_that_greedy_misses():
 
 def test_poses_the_robot_has_been_at_are_avoided_while_another_move_is_free():
     gains = {2: 5.0, 4: 1.0}
-    visited = frozenset({state_key(LINE, (2, 0, 0, 0, 0))})
+    visited = frozenset({LINE.state_key((2, 0, 0, 0, 0))})
     result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), None, 2, 1, visited)
     assert result.best.actions == ["x+"]  # x- pays more but the robot was there
     wall = CollisionChecker(np.array([[4.5, 0.5, 0.5]]), radius=0.3)  # x+ blocked: the visited pose is all there is
@@ -133,12 +133,12 @@ def test_a_refused_move_blocks_the_same_move_from_neighbouring_poses_only():
 
 def test_planar_states_are_keyed_modulo_a_full_turn():
     space = PlanarSpace(area=Box(min=(0, 0, 0), max=(5, 5, 1)), turn_deg=90)
-    assert state_key(space, (1.0, 2.0, 0.0)) == state_key(space, (1.0, 2.0, 2 * np.pi))
-    assert state_key(space, (1.0, 2.0, 0.0)) != state_key(space, (1.0, 2.0, np.pi / 2))
+    assert space.state_key((1.0, 2.0, 0.0)) == space.state_key((1.0, 2.0, 2 * np.pi))
+    assert space.state_key((1.0, 2.0, 0.0)) != space.state_key((1.0, 2.0, np.pi / 2))
 
 
 def test_collision_checker_agrees_with_a_brute_force_test_on_random_segments():
-    from naive_planner import segment_free
+    from magician.service.naive_planner import segment_free
 
     rng = np.random.default_rng(3)
     points = rng.uniform(0.0, 10.0, size=(400, 3))
@@ -150,3 +150,71 @@ def test_collision_checker_agrees_with_a_brute_force_test_on_random_segments():
     expected = np.array([segment_free(points, a, b, 0.6) for a, b in zip(starts, ends)])
     assert np.array_equal(got, expected)
     assert got[:20].all() and 50 < (~got).sum() < 280  # both outcomes are well represented
+
+
+class Rail(RobotSpace):
+    """A third kind of robot, defined here only: a camera on a rail along x, 1 m per move."""
+
+    length: int = 7
+
+    def pose(self, state):
+        return pose_from_angles((state + 0.5, 0.5, 0.5), 0.0, 0.0)
+
+    def camera_centre(self, state):
+        return np.array([state + 0.5, 0.5, 0.5])
+
+    def neighbours(self, state):
+        return [(label, state + d) for label, d in (("ahead", 1), ("back", -1)) if 0 <= state + d < self.length]
+
+    def snap(self, T_wc):
+        return int(np.clip(np.floor(T_wc[0, 3]), 0, self.length - 1))
+
+    def state_key(self, state):
+        return state
+
+    def position_key(self, state):
+        return state
+
+    @property
+    def max_move_length(self):
+        return 1.0
+
+    @property
+    def can_rotate(self):
+        return False
+
+
+def test_a_new_robot_is_one_class_the_search_and_the_frontier_need_nothing_else():
+    from magician.service.frontier import frontier_reach
+
+    rail = Rail()
+    gains = {2: 5.0, 1: 0.0, 4: 4.0, 5: 10.0}
+
+    def evaluate(poses):
+        out = []
+        for pose in poses:
+            g = torch.tensor([rail.snap(pose)])
+            out.append(ViewEffect(g, torch.tensor([float(gains.get(int(g), 0.0))]), g))
+        return out
+
+    wall = CollisionChecker(np.array([[6.5, 0.5, 0.5]]), radius=0.3)
+    result = beam_search(rail, 3, torch.ones(7), evaluate, wall, beam_width=2, horizon=3)
+    assert result.best.actions == ["ahead", "ahead", "back"] and result.best.total == pytest.approx(14.0)
+    assert result.n_rejected == 1  # 5 -> 6 ends at the wall
+    assert frontier_reach(rail, 40.0) == pytest.approx(3.0)
+
+
+def test_no_planner_module_asks_which_robot_it_has():
+    """Robot-specific behaviour lives in the action-space classes, not in isinstance switches."""
+    import ast
+    from pathlib import Path
+
+    service = Path(__file__).resolve().parents[1] / "service"
+    switches = []
+    for path in service.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "isinstance":
+                names = {n.id for n in ast.walk(node.args[1]) if isinstance(n, ast.Name)}
+                if names & {"DroneGridSpace", "PlanarSpace"}:
+                    switches.append(f"{path.name}:{node.lineno}")
+    assert not switches, switches

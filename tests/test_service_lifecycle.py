@@ -79,7 +79,7 @@ def test_plan_before_any_observe_is_failed_precondition(client, small_spec):
 
 
 def _grid_index(space: DroneGridSpace, pose: np.ndarray) -> tuple[int, ...]:
-    index = space.nearest_index(pose)
+    index = space.snap(pose)
     np.testing.assert_allclose(space.pose(index), pose, atol=1e-9)  # the pose is exactly a grid pose
     return index
 
@@ -96,7 +96,7 @@ def test_random_plan_on_drone_grid_takes_horizon_single_steps_inside_the_box(cli
     assert plan.gains == [0.0] * spec.params.horizon
     assert plan.execute_steps == spec.params.execute_steps
     assert "search" in plan.stats.stage_times_s
-    previous = space.nearest_index(pose)
+    previous = space.snap(pose)
     for T, action in zip(plan.poses, plan.actions):
         assert spec.action_space.camera_box.contains(T[:3, 3])
         index = _grid_index(space, T)
@@ -112,7 +112,7 @@ def test_random_plan_on_planar_space_follows_its_moves(client, small_spec, frame
         session.observe(depth, pose)
         plan = session.plan(horizon=4)
     assert plan.status == PlanStatus.OK and len(plan.actions) == 4
-    state = space.state_of(pose)
+    state = space.snap(pose)
     for T, action in zip(plan.poses, plan.actions):
         moves = dict(space.neighbours(state))
         assert action in moves

@@ -9,10 +9,11 @@ import trimesh
 
 from magician.schemas import Box, DroneGridSpace, Intrinsics, PlanarSpace, pose_from_angles, ObserveRequest, PlannerOptions, PlanParams, PlanStatus, SessionSpec
 from magician.service.session_state import SessionState
-from magician.simulator.scene_spec import auto_spec
+from magician.service.strategies import STRATEGIES
+from magician.simulator.scenes.spec import auto_spec
 from magician.simulator.sensor import DepthSensor
 
-from naive_planner import naive_plan, segment_free
+from magician.service.naive_planner import naive_plan, segment_free
 
 SENSOR = Intrinsics.from_vertical_fov(96, 54, 60.0)
 PLANNING = Intrinsics.from_vertical_fov(48, 27, 60.0)
@@ -36,7 +37,7 @@ def session(world, strategy: str, seed: int = 0, **params) -> SessionState:
         planning_intrinsics=PLANNING, sensor_range=scene_spec.sensor_range, strategy=strategy, seed=seed,
         params=PlanParams(**params), planner=PlannerOptions(proxy_density=0.15),
     )
-    return SessionState("test", spec, torch.device("cpu"))
+    return SessionState("test", spec, torch.device("cpu"), STRATEGIES[spec.strategy])
 
 
 def observe(state: SessionState, world, poses) -> list:
@@ -126,7 +127,7 @@ def test_no_free_move_is_a_status_not_an_error():
     spec = SessionSpec(bounds=box, action_space=space, sensor_intrinsics=SENSOR, planning_intrinsics=PLANNING,
                        sensor_range=20.0, strategy="magician", params=PlanParams(beam_width=2, horizon=2),
                        planner=PlannerOptions(proxy_density=0.05, collision_radius=2.5))
-    state = SessionState("room", spec, torch.device("cpu"))
+    state = SessionState("room", spec, torch.device("cpu"), STRATEGIES[spec.strategy])
     sensor = DepthSensor(room, SENSOR, max_range=20.0)
     views = [(0.0, a) for a in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)] + [(1.2, 0.0), (-1.2, 0.0)]
     for seq, (elevation, azimuth) in enumerate(views + [(0.0, 0.0)]):
@@ -245,26 +246,76 @@ def test_the_robot_is_not_boxed_in_by_the_shell_imagined_around_it():
     95 steps. The space the robot's body has been in is free, so a translation stays possible."""
     from magician.service.pipeline import collision_checker
     from magician.service.gaussians import build_gaussians
-    from magician.service.search import _position
     from magician.simulator.episode import EpisodeConfig, execute_action, session_spec_for
     from magician.simulator.scenes import load_scene
-    from magician.schemas import snap_to_space
 
     scene = load_scene("statue")
     sensor = DepthSensor(scene.mesh, max_range=scene.spec.sensor_range)
     robot = scene.spec.make_robot(scene.mesh)
     spec = session_spec_for(scene, EpisodeConfig(start=3), sensor)
-    state = SessionState("statue", spec, torch.device("cpu"))
+    state = SessionState("statue", spec, torch.device("cpu"), STRATEGIES[spec.strategy])
     space, pose = spec.action_space, scene.spec.start_pose(3)
     for step in range(10):
         state.integrate(ObserveRequest(seq=step, depth=sensor.render(pose), pose=pose))
-        checker = collision_checker(state, build_gaussians(state.proxies, state.occupancy.predict(state.proxies)))
-        here = snap_to_space(space, pose)
+        checker = collision_checker(state.view(), build_gaussians(state.proxies, state.occupancy.predict(state.proxies)))
+        here = space.snap(pose)
         moves = [(l, n) for l, n in space.neighbours(here) if l[0] in "xyz"]
-        ends = np.array([_position(space, n) for _, n in moves])
-        free = checker.segments_free(np.repeat(_position(space, here)[None], len(ends), 0), ends)
+        ends = np.array([space.camera_centre(n) for _, n in moves])
+        free = checker.segments_free(np.repeat(space.camera_centre(here)[None], len(ends), 0), ends)
         assert free.any(), f"step {step}: every translation from {here} is blocked"
         plan = state.plan(spec.params)
         target = execute_action(space, pose, plan.actions[0])
         if robot.try_move(pose, target):
             pose = target
+
+
+def test_every_strategy_name_has_a_plan_function():
+    from magician.schemas import STRATEGY_NAMES
+
+    assert tuple(STRATEGIES) == STRATEGY_NAMES
+
+
+@pytest.mark.parametrize("strategy", ["magician", "random"])
+def test_a_strategy_reads_the_view_and_changes_the_session_only_through_its_update(world, strategy):
+    state = session(world, strategy, beam_width=2, horizon=3)
+    observe(state, world, start_poses(world, 2))
+    view = state.view()
+    before = (state.n_plans, state.rng.bit_generator.state, state.first_plan_gain, state._last_plan)
+    first = state.strategy(view, state.spec.params, False)
+    again = state.strategy(view, state.spec.params, False)
+    assert (state.n_plans, state.rng.bit_generator.state, state.first_plan_gain, state._last_plan) == before
+    assert first.result.actions == again.result.actions and first.result.gains == again.result.gains
+    assert first.update.rng_state == again.update.rng_state and first.update.first_plan_gain == again.update.first_plan_gain
+    assert first.update.sent is not None
+    np.testing.assert_array_equal(first.update.sent[0], state.current_pose[:3, 3])
+    np.testing.assert_array_equal(first.update.sent[1], first.result.poses[0, :3, 3])
+    if strategy == "random":
+        assert first.update.rng_state != view.rng_state  # it drew
+    else:
+        assert first.update.rng_state is None and first.update.first_plan_gain > 0  # the first plan sets the reference
+
+    state.apply(first.update)
+    assert state.n_plans == 1 and state._last_plan is first.update.sent
+    if strategy == "random":
+        assert state.rng.bit_generator.state == first.update.rng_state
+    else:
+        assert state.first_plan_gain == first.update.first_plan_gain
+
+
+def test_a_session_replayed_from_its_frames_and_plan_updates_plans_the_same(world):
+    """What a journal needs: frames and the recorded plan updates rebuild a session that plans alike."""
+    live = session(world, "random", horizon=3)
+    journal = []
+    poses = start_poses(world, 3)
+    for seq, pose in enumerate(poses):
+        live.integrate(ObserveRequest(seq=seq, depth=world[2].render(pose), pose=pose))
+        outcome = live.strategy(live.view(), live.spec.params, False)
+        live.apply(outcome.update)
+        journal.append((pose, outcome.update))
+    replayed = session(world, "random", horizon=3)
+    for seq, (pose, update) in enumerate(journal):
+        replayed.integrate(ObserveRequest(seq=seq, depth=world[2].render(pose), pose=pose))
+        replayed.apply(update)
+    assert replayed.rng.bit_generator.state == live.rng.bit_generator.state
+    assert (replayed.n_plans, replayed.refused_segments) == (live.n_plans, live.refused_segments)
+    assert replayed.plan(replayed.spec.params).actions == live.plan(live.spec.params).actions

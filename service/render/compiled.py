@@ -1,19 +1,17 @@
-"""The compiled CPU renderer (numba): the semantics and outputs of :func:`magician.service.render.render_batch`,
-computed view by view in machine code instead of batched tensor passes (``method="compiled"``;
-``method="auto"``, the default, picks it on a CPU when numba is installed).
+"""The compiled CPU compositor (numba, ``method="compiled"``, the default on a CPU with numba installed).
 
 Why it exists: the tensor path pays for every (view, Gaussian) pair and every fragment several times
 over (gather, sort, cumulative sum, scatter), and about 11 fragments per pixel are blended before a
-pixel stops (``render`` module docstring). Walking each view's depth-sorted splats and touching
-each live pixel of a footprint once does the minimum work: on the castle benchmark (2 CPU cores) it
-is several times faster (``bench/render_alternatives.py --variants front_to_back compiled``). It is
-optional: without numba, or on CUDA, the tensor path runs.
+pixel stops (:mod:`magician.service.render.tensor` docstring). Walking each view's depth-sorted
+splats and touching each live pixel of a footprint once does the minimum work: on the castle
+benchmark (2 CPU cores) it is several times faster (``bench/render_alternatives.py --variants
+front_to_back compiled``). It is optional: without numba, or on CUDA, the tensor path runs.
 
 Per chunk of views, three kernels, each parallel over views:
 
-1. project: the Gaussians of every block that :func:`magician.service.render_project.visible_blocks` keeps
-   (torch, shared with the tensor path) are projected and culled exactly as
-   :func:`magician.service.render_project.project_gaussians` does, then sorted by (z as float32, index);
+1. project: the Gaussians of every block that :func:`magician.service.render.project.visible_blocks`
+   keeps (torch, shared with the tensor path) are projected and culled exactly as
+   :func:`magician.service.render.project.project_gaussians` does, then sorted by (z as float32, index);
 2. composite: front to back, one pixel at a time, in float64 transmittance, keeping every blended
    fragment (the contributions need the final depth);
 3. resolve: after ``pixel_weight`` (torch) has turned the depth images into weights, the weighted
@@ -24,6 +22,7 @@ from __future__ import annotations
 
 import math
 import threading
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np
@@ -32,8 +31,8 @@ from torch import Tensor
 
 from magician.schemas import Intrinsics
 
-from .render import _INDEX_BITS, ALPHA_MAX, ALPHA_MIN, LOG_ALPHA_MIN, T_MEDIAN, RenderOutput
-from .render_project import GaussianBlocks, jacobian_clamp, visible_blocks
+from .project import GaussianBlocks, jacobian_clamp, visible_blocks
+from .settings import _INDEX_BITS, ALPHA_MAX, ALPHA_MIN, LOG_ALPHA_MIN, T_MEDIAN, RenderOutput, RenderSettings
 
 try:  # optional: the planner runs without it (tensor path)
     import numba
@@ -62,14 +61,10 @@ def render_chunk(
     w2c: Tensor,
     intrinsics: Intrinsics,
     blocks: GaussianBlocks,
+    settings: RenderSettings,
     *,
     novelty: Optional[Tensor],
     pixel_weight: Optional[Callable[[Tensor], Tensor]],
-    near: float,
-    max_range: float,
-    dilation: float,
-    fov_clamp: Optional[float],
-    t_stop: float,
 ) -> tuple[RenderOutput, dict]:
     """Render the b views of ``w2c`` [b, 4, 4]; view indices in the output are local to the chunk.
     Returns the output and counters (pairs, candidates, generated, blended)."""
@@ -77,33 +72,65 @@ def render_chunk(
         raise RuntimeError("method='compiled' needs numba (pip install numba); use method='front_to_back'")
     if means.device.type != "cpu":
         raise ValueError("method='compiled' runs on the CPU only; use method='front_to_back' on CUDA")
+    splats = _project(means, opacities, scale, w2c, intrinsics, blocks, settings)
+    T, depth, groups = _composite(splats, intrinsics, settings.t_stop)
+    out = _resolve(splats, T, depth, groups, means.shape[0], novelty, pixel_weight)
+    blended = int(sum(int(g[3].sum()) for g in groups))
+    counters = dict(pairs=int(splats.count.sum()), candidates=int(splats.candidates.sum()),
+                    generated=int(splats.area.sum()), kept=blended, blended=blended, rounds=len(groups))
+    return out, counters
+
+
+@dataclass
+class _Splats:
+    """The P splats of b views, each view's slice ``[offset[b], offset[b] + count[b])`` sorted front to
+    back, in the kernels' numpy arrays: gaussian [P] int32, z [P] float32, f [P, 6] float64 (u, v,
+    conic a, b, c, log opacity), box [P, 4] int32 (x0, x1, y0, y1, inclusive, inside the image);
+    offset [b + 1], count [b], area [b] (pixels of the footprint boxes), candidates [b] (pairs that
+    reached the exact projection), all int64."""
+
+    gaussian: np.ndarray
+    z: np.ndarray
+    f: np.ndarray
+    box: np.ndarray
+    offset: np.ndarray
+    count: np.ndarray
+    area: np.ndarray
+    candidates: np.ndarray
+
+
+def _project(means, opacities, scale, w2c, intrinsics, blocks, settings) -> _Splats:
+    """Kernel 1 over the blocks that :func:`visible_blocks` keeps."""
     B, H, W = w2c.shape[0], intrinsics.height, intrinsics.width
-    keep = visible_blocks(scale, w2c, intrinsics, blocks, near=near, max_range=max_range, dilation=dilation,
-                          fov_clamp=fov_clamp).numpy()
+    keep = visible_blocks(scale, w2c, intrinsics, blocks, settings).numpy()
     block_count = blocks.count.numpy()
     candidates = keep.astype(np.int64) @ block_count  # [B] pairs reaching the exact projection
     soff = _offsets(candidates)
     P = int(soff[-1])
-    clamp = np.array(jacobian_clamp(intrinsics, fov_clamp))
+    clamp = np.array(jacobian_clamp(intrinsics, settings.fov_clamp))
     camera = np.array([intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy])
-    splat_g = np.empty(P, np.int32)
-    splat_z = np.empty(P, np.float32)
-    splat_f = np.empty((P, 6), np.float64)  # u, v, conic a, b, c, log opacity
-    splat_box = np.empty((P, 4), np.int32)  # x0, x1, y0, y1, inclusive, inside the image
-    scount = np.zeros(B, np.int64)
-    area = np.zeros(B, np.int64)
+    splats = _Splats(np.empty(P, np.int32), np.empty(P, np.float32), np.empty((P, 6), np.float64),
+                     np.empty((P, 4), np.int32), soff, np.zeros(B, np.int64), np.zeros(B, np.int64), candidates)
     with _KERNEL_LOCK:
         # Means and opacities in block order, so a block's Gaussians are contiguous in memory.
         _project_views(w2c.to(torch.float64).numpy(), keep, blocks.start.numpy(), block_count, blocks.order.numpy(),
                        means.index_select(0, blocks.order).to(torch.float64).numpy(),
                        torch.log(opacities.index_select(0, blocks.order)).to(torch.float64).numpy(),
-                       scale, camera, clamp, H, W, near, max_range, dilation, soff, splat_g, splat_z, splat_f,
-                       splat_box, scount, area)
+                       scale, camera, clamp, H, W, settings.near, settings.max_range, settings.dilation, soff,
+                       splats.gaussian, splats.z, splats.f, splats.box, splats.count, splats.area)
+    return splats
 
+
+def _composite(splats: _Splats, intrinsics: Intrinsics, t_stop: float) -> tuple[np.ndarray, np.ndarray, list]:
+    """Kernel 2 on groups of views whose worst-case fragments fit :data:`FRAGMENT_BUDGET`.
+
+    Returns T and depth [b, H, W] and per group (first view, end view, fragment offsets, fragment
+    counts, pixel, splat, weight, seen)."""
+    B, H, W = splats.count.shape[0], intrinsics.height, intrinsics.width
     # Worst case of a view's fragments: every pixel of every footprint box, but no pixel blends more
     # than log(t_stop) / log(1 - 1/255) of them (each multiplies T by at most 1 - 1/255).
     per_pixel = int(math.ceil(math.log(t_stop) / math.log1p(-ALPHA_MIN))) + 1
-    bound = np.minimum(area, H * W * per_pixel)
+    bound = np.minimum(splats.area, H * W * per_pixel)
     T = np.ones((B, H, W), np.float32)
     depth = np.zeros((B, H, W), np.float32)
     groups = []
@@ -118,11 +145,18 @@ def render_chunk(
         frag_w, frag_seen = np.empty(total, np.float32), np.empty(total, np.bool_)
         fcount = np.zeros(last - first, np.int64)
         with _KERNEL_LOCK:
-            _composite_views(first, soff, scount, splat_z, splat_f, splat_box, H, W, t_stop, foff,
+            _composite_views(first, splats.offset, splats.count, splats.z, splats.f, splats.box, H, W, t_stop, foff,
                              T, depth, frag_pix, frag_splat, frag_w, frag_seen, fcount)
         groups.append((first, last, foff, fcount, frag_pix, frag_splat, frag_w, frag_seen))
         first = last
+    return T, depth, groups
 
+
+def _resolve(splats: _Splats, T, depth, groups, n_gaussians, novelty, pixel_weight) -> RenderOutput:
+    """Kernel 3 after ``pixel_weight`` (torch) has weighted the depth images."""
+    B, H, W = depth.shape
+    P = splats.gaussian.shape[0]
+    soff = splats.offset
     depth_t = torch.from_numpy(depth)
     weight_img = (depth_t > 0) if pixel_weight is None else pixel_weight(depth_t)
     weight_img = weight_img.to(torch.float32).contiguous().numpy().reshape(B, H * W)
@@ -134,13 +168,13 @@ def render_chunk(
     ccount, vcount = np.zeros(B, np.int64), np.zeros(B, np.int64)
     with _KERNEL_LOCK:
         for first, last, foff, fcount, frag_pix, frag_splat, frag_w, frag_seen in groups:
-            _resolve_views(first, last, means.shape[0], soff, scount, splat_g, foff, fcount, frag_pix, frag_splat,
-                           frag_w, frag_seen, weight_img, has_novelty, novelty_np, nov_img.reshape(B, H * W),
-                           contrib_g, contrib_v, seen_g, ccount, vcount)
+            _resolve_views(first, last, n_gaussians, soff, splats.count, splats.gaussian, foff, fcount, frag_pix,
+                           frag_splat, frag_w, frag_seen, weight_img, has_novelty, novelty_np,
+                           nov_img.reshape(B, H * W), contrib_g, contrib_v, seen_g, ccount, vcount)
         c_idx = _compact(soff, ccount)
         s_idx = _compact(soff, vcount)
     views = np.arange(B, dtype=np.int64)
-    out = RenderOutput(
+    return RenderOutput(
         depth=depth_t, alpha=torch.from_numpy(1.0 - T), novelty=torch.from_numpy(nov_img) if has_novelty else None,
         contrib_view=torch.from_numpy(np.repeat(views, ccount)),
         contrib_gaussian=torch.from_numpy(contrib_g[c_idx].astype(np.int64)),
@@ -148,10 +182,6 @@ def render_chunk(
         seen_view=torch.from_numpy(np.repeat(views, vcount)),
         seen_gaussian=torch.from_numpy(seen_g[s_idx].astype(np.int64)),
     )
-    blended = int(sum(int(g[3].sum()) for g in groups))
-    counters = dict(pairs=int(scount.sum()), candidates=int(candidates.sum()), generated=int(area.sum()),
-                    kept=blended, blended=blended, rounds=len(groups))
-    return out, counters
 
 
 def _offsets(counts: np.ndarray) -> np.ndarray:

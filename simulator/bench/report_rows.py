@@ -1,5 +1,5 @@
 """Benchmark rows (one JSON object per run of ``results.jsonl``): loading, selecting, ordering, and
-the per-cell statistics the tables and figures share (see :mod:`magician.simulator.report`)."""
+the per-cell statistics the tables and figures share (see :mod:`.report`)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,9 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-STRATEGY_ORDER = ("magician", "greedy", "frontier", "random")
+from magician.schemas import STRATEGY_NAMES
+
+STRATEGY_ORDER = STRATEGY_NAMES
 """Column order of the tables (the DESIGN §7 strategies; other names follow alphabetically)."""
 
 KINDS = ("outdoor", "indoor")

@@ -1,4 +1,5 @@
-"""The naive reference planner (tests and benchmarks only), as the official code plans.
+"""The naive reference planner, as the official code plans: the optimised pipeline's executable
+specification (the tests and bench/plan_latency.py compare the two).
 
 It does everything the optimised planner shares or keeps incrementally from scratch, every time:
 - it replays every past frame into fresh proxy points to get carving and observed flags (the
@@ -12,7 +13,7 @@ Same inputs, same answer: that is what ``test_optimised_planner_equals_naive`` a
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -21,11 +22,9 @@ from magician.schemas import PlanParams, depth_to_points
 from magician.service.gain import depth_threshold, depth_weight
 from magician.service.collision import CollisionChecker
 from magician.service.gaussians import build_gaussians
-from magician.service.pipeline import PLANNING_RENDER, obstacle_points
+from magician.service.pipeline import obstacle_points
 from magician.service.proxies import ProxyPoints
-from magician.service.render import render_batch
-from magician.service.search import state_key
-from magician.service.trajectory import max_move_length, snap_to_space
+from magician.service.render import PLANNING_RENDER, render_batch
 
 
 @dataclass
@@ -42,7 +41,7 @@ def replay_proxies(state, frames) -> ProxyPoints:
     spec = state.spec
     proxies = ProxyPoints.create(state.proxies.bounds, len(state.proxies), spec.seed, state.device)
     assert torch.equal(proxies.positions, state.proxies.positions)
-    reach = 1.5 * max_move_length(spec.action_space)
+    reach = 1.5 * spec.action_space.max_move_length
     before = None
     for depth, pose in frames:
         points = depth_to_points(depth, spec.sensor_intrinsics, pose, spec.sensor_range)
@@ -71,12 +70,12 @@ def naive_plan(state, frames, params: PlanParams):
     proxies = replay_proxies(state, frames)
     gaussians = build_gaussians(proxies, state.occupancy.predict(proxies))
     radius = state.collision_radius
-    obstacles = obstacle_points(state, radius / 2.0, gaussians.means)
+    obstacles = obstacle_points(state.view(), radius / 2.0, gaussians.means)
     refused = CollisionChecker(np.zeros((0, 3)), radius, state.refused_segments)  # only the refused moves
     d_th = depth_threshold(spec.bounds)
     camera = spec.planning_camera
-    visited = {state_key(space, snap_to_space(space, pose)) for _, pose in frames}
-    beams = [NaiveBeam([snap_to_space(space, state.current_pose)], [], [], gaussians.novelty.clone())]
+    visited = {space.state_key(space.snap(pose)) for _, pose in frames}
+    beams = [NaiveBeam([space.snap(state.current_pose)], [], [], gaussians.novelty.clone())]
     renders = 0
     for depth in range(params.horizon):
         children = []
@@ -90,13 +89,13 @@ def naive_plan(state, frames, params: PlanParams):
                 if not refused.segments_free(here[None, :3, 3], pose[None, :3, 3])[0]:
                     continue
                 moves.append((action, nxt, pose))
-            if any(state_key(space, nxt) not in visited for _, nxt, _ in moves):
-                moves = [m for m in moves if state_key(space, m[1]) not in visited]  # a new pose if there is one
+            if any(space.state_key(nxt) not in visited for _, nxt, _ in moves):
+                moves = [m for m in moves if space.state_key(m[1]) not in visited]  # a new pose if there is one
             for action, nxt, pose in moves:
                 out = render_batch(
                     gaussians.means, gaussians.opacities, gaussians.scale,
                     torch.as_tensor(pose[None], dtype=torch.float32), camera,
-                    novelty=beam.novelty, max_range=spec.sensor_range, **PLANNING_RENDER,
+                    replace(PLANNING_RENDER, max_range=spec.sensor_range), novelty=beam.novelty,
                 )
                 renders += 1
                 gain = float((depth_weight(out.depth, d_th, spec.sensor_range) * out.novelty).sum())

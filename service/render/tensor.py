@@ -1,6 +1,31 @@
-"""Stages 2 and 3 of the tensor renderer (:mod:`magician.service.render`, ``method="front_to_back"``):
-front-to-back compositing of the depth-sorted splats in windows of depth ranks, then the images
-and the sparse per-(view, Gaussian) contributions. Pure torch, any device."""
+"""The tensor compositor (``method="front_to_back"``, the default on CUDA): pure torch, any device.
+
+Per chunk of views, three stages:
+
+1. :func:`magician.service.render.project.project_gaussians`: Gaussians are grouped into spatial
+   blocks; a block is dropped for a view when its bounding sphere fails the near/far planes or four
+   conservative side planes (the footprint's worst-case half-width is linear in z, so "footprint
+   touches the image" implies a plane inequality). Surviving (view, Gaussian) pairs get the exact
+   projection, conic, footprint bounding box and cull, then one sort on the unique key (view, z
+   bits, Gaussian index).
+2. :func:`composite_front_to_back`: all views advance in lockstep through their depth-sorted lists
+   in windows of ``chunk`` ranks (growing by ``growth`` per round). Before a window, a Gaussian
+   whose footprint box holds no live pixel (a summed-area table of the per-pixel "not done" mask) is
+   culled: exact, because a done pixel takes no more Gaussians. Survivors emit fragments over dense
+   ``K x K`` patches (K in :data:`PATCH_SIDES`, larger boxes pixel by pixel); fragments with alpha
+   >= 1/255 at live pixels are sorted by (pixel, depth rank) and composited with a segmented
+   log-space cumulative sum (float64), which keeps the stop rule exact because T only decreases
+   along a pixel. Work scales with fragments in front of the stop, not with depth complexity.
+3. :func:`resolve_outputs`: depth, alpha, novelty images and the sparse contributions from the
+   blended fragments.
+
+The cost is bound by the number of blended fragments, which the stop rule makes large: a pixel
+ends only on a Gaussian whose alpha would take T below 1e-4, so it lingers at T ~ 1e-3 collecting
+faint fragments (about 12 blended fragments per pixel at 57 x 32, 45 % of them with weight < 1e-3).
+``torch.compile`` of the dense kernels was measured slower than eager on this CPU and is not
+offered. The 3DGS-style tile compositor that ``bench/render_alternatives.py`` measures against this
+one (``bench/render_tiles.py``) plugs into :func:`render_chunk` as its ``compositor``.
+"""
 
 from __future__ import annotations
 
@@ -11,23 +36,31 @@ from typing import Callable, Optional
 import torch
 from torch import Tensor
 
-from .render import ALPHA_MAX, LOG_ALPHA_MIN, LOG_T_MEDIAN, PAD, PATCH_SIDES, T_STOP, RenderOutput
-from .render_project import Splats, project_gaussians
+from magician.schemas import Intrinsics
+
+from .project import GaussianBlocks, Splats, project_gaussians
+from .settings import ALPHA_MAX, LOG_ALPHA_MIN, LOG_T_MEDIAN, PAD, PATCH_SIDES, RenderOutput, RenderSettings
 
 
-def render_chunk_tensors(means, opacities, scale, views, intrinsics, blocks, method, *, novelty, pixel_weight,
-                         near, max_range, dilation, fov_clamp, t_stop, chunk, growth) -> tuple[RenderOutput, dict]:
-    """One chunk of views by the tensor path: project, composite (front to back or tiles), resolve."""
+def render_chunk(
+    means: Tensor,
+    opacities: Tensor,
+    scale: float,
+    w2c: Tensor,
+    intrinsics: Intrinsics,
+    blocks: GaussianBlocks,
+    settings: RenderSettings,
+    *,
+    novelty: Optional[Tensor],
+    pixel_weight: Optional[Callable[[Tensor], Tensor]],
+    compositor: Optional[Callable[..., tuple["Canvas", "Fragments", dict]]] = None,
+) -> tuple[RenderOutput, dict]:
+    """Render the b views of ``w2c`` [b, 4, 4]: project, composite, resolve; view indices in the output
+    are local to the chunk. ``compositor(splats, b, H, W, settings)`` replaces
+    :func:`composite_front_to_back` (the benchmark's tiles). Returns the output and counters."""
     H, W = intrinsics.height, intrinsics.width
-    splats = project_gaussians(means, opacities, scale, views, intrinsics, blocks,
-                               near=near, max_range=max_range, dilation=dilation, fov_clamp=fov_clamp)
-    if method == "front_to_back":
-        canvas, fragments, counters = composite_front_to_back(splats, views.shape[0], H, W, t_stop=t_stop,
-                                                              chunk=chunk, growth=growth)
-    else:
-        from .render_tiles import composite_tiles  # the benchmark's alternative; imports this module
-
-        canvas, fragments, counters = composite_tiles(splats, views.shape[0], H, W, t_stop=t_stop)
+    splats = project_gaussians(means, opacities, scale, w2c, intrinsics, blocks, settings)
+    canvas, fragments, counters = (compositor or composite_front_to_back)(splats, w2c.shape[0], H, W, settings)
     part = resolve_outputs(splats, canvas, fragments, means.shape[0], H, W, novelty, pixel_weight)
     counters.update(pairs=splats.z.numel(), candidates=splats.n_candidates, blended=fragments.pixel.numel())
     return part, counters
@@ -78,9 +111,10 @@ class Fragments:
 
 
 def composite_front_to_back(
-    splats: Splats, B: int, H: int, W: int, *, t_stop: float = T_STOP, chunk: int = 128, growth: float = 1.25
+    splats: Splats, B: int, H: int, W: int, settings: RenderSettings
 ) -> tuple[Canvas, Fragments, dict]:
-    """Composite B views' depth-sorted splats (H x W images) in lockstep windows of depth ranks.
+    """Composite B views' depth-sorted splats (H x W images) in lockstep windows of depth ranks
+    (``settings.chunk`` ranks at first, ``settings.growth`` times more each round).
 
     Returns the final canvas, the blended fragments and counters. The blended fragments are kept
     until :func:`resolve_outputs` needs the final depth (13 bytes each; about 22k per 57 x 32 view
@@ -101,10 +135,10 @@ def composite_front_to_back(
     stores: list[tuple[Tensor, Tensor, Tensor, Tensor]] = []
     counters = dict(rounds=0, culled=0, generated=0, kept=0)
     longest = int(splats.view_count.max()) if splats.z.numel() else 0
-    lo, width = 0, float(chunk)
+    lo, width = 0, float(settings.chunk)
     while lo < longest:
         hi = min(longest, lo + max(1, int(width)))
-        lo_this, lo, width = lo, hi, width * growth
+        lo_this, lo, width = lo, hi, width * settings.growth
         counters["rounds"] += 1
         ranks = torch.arange(lo_this, hi, device=device)
         in_view = ranks[None, :] < splats.view_count[:, None]
@@ -132,7 +166,7 @@ def composite_front_to_back(
         if frag is None:
             continue
         counters["kept"] += frag[0].numel()
-        stores.append(_composite_window(splats, canvas, pair, rank, hi - lo_this, math.log(t_stop), *frag))
+        stores.append(_composite_window(splats, canvas, pair, rank, hi - lo_this, math.log(settings.t_stop), *frag))
     return canvas, Fragments.cat(stores, device), counters
 
 

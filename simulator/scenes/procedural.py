@@ -334,11 +334,3 @@ class PartsScene:
                 inside[near] = part.contains(points[near])
         return inside
 
-
-def parts_of_mesh(mesh: trimesh.Trimesh, name: str) -> PartsScene:
-    """An outdoor scene from a mesh made by concatenating closed parts (e.g. the built-in castle).
-
-    ``mesh.split`` keeps the concatenation order, so the result's mesh hash equals the input's.
-    """
-    parts = [mesh_part(piece) for piece in mesh.split(only_watertight=False)]
-    return PartsScene(name=name, parts=parts)

@@ -28,11 +28,23 @@ from pydantic import BaseModel, ConfigDict, Field, model_serializer, model_valid
 from magician.schemas import DEFAULT_SENSOR_INTRINSICS, Box, DroneGridSpace, PlanarSpace, depth_to_points
 from magician.schemas.action_space import GridIndex, PlanarState
 
-from .robot import PlanarRobot, Robot
-from .sensor import DepthSensor, RayCaster
+from ..robot import PlanarRobot, Robot
+from ..sensor import DepthSensor, RayCaster
 
 N_STARTS = 5
 """Start poses per scene (the paper's five random starting poses)."""
+
+PLANAR_PITCH_DEG = PlanarSpace.model_fields["pitch_deg"].default
+PLANAR_STEP = PlanarSpace.model_fields["step"].default
+PLANAR_TURN_DEG = PlanarSpace.model_fields["turn_deg"].default
+"""The planar robot's default camera pitch, forward step and turn: the wire contract's
+(:class:`~magician.schemas.PlanarSpace`), so a spec and a session agree unless told otherwise."""
+
+PLANAR_ROBOT_RADIUS = 0.3
+"""Default radius of the planar robot's body around its camera centre, metres."""
+
+DRONE_CLEARANCE = 0.5
+"""Default distance the drone's camera keeps from every surface, metres."""
 
 
 DRONE_FIELDS = ("camera_box", "nx", "ny", "nz", "n_elevation", "n_azimuth", "elevation_min_deg",
@@ -71,10 +83,10 @@ class PlanarRobotSpec(BaseModel):
 
     area: Box = Field(description="region the camera centre may occupy (x, y); its z range is ignored")
     camera_height: float = Field(allow_inf_nan=False, description="camera centre z in the world, metres")
-    pitch_deg: float = Field(default=0.0, gt=-90.0, lt=90.0, description="camera elevation, degrees (+ looks up)")
-    step: float = Field(default=0.5, gt=0.0, description="forward move, metres")
-    turn_deg: float = Field(default=30.0, gt=0.0, le=180.0, description="turn angle, degrees")
-    robot_radius: float = Field(default=0.3, gt=0.0, description="metres the camera centre keeps from any surface")
+    pitch_deg: float = Field(default=PLANAR_PITCH_DEG, gt=-90.0, lt=90.0, description="camera elevation, degrees (+ looks up)")
+    step: float = Field(default=PLANAR_STEP, gt=0.0, description="forward move, metres")
+    turn_deg: float = Field(default=PLANAR_TURN_DEG, gt=0.0, le=180.0, description="turn angle, degrees")
+    robot_radius: float = Field(default=PLANAR_ROBOT_RADIUS, gt=0.0, description="metres the camera centre keeps from any surface")
     starts: list[PlanarStart] = Field(min_length=1)
 
     @model_validator(mode="after")
@@ -126,7 +138,7 @@ class SceneSpec(BaseModel):
     coverage_epsilon: float = Field(gt=0, description="a ground-truth point is covered within this distance, metres")
     sensor_range: float = Field(gt=0, description="z-depth beyond which the sensor returns nothing, metres")
     gt_voxel_size: float = Field(gt=0, description="ground-truth points are one per voxel of this edge, metres")
-    robot_clearance: float = Field(default=0.5, ge=0, description="distance the drone's camera keeps from the surface, metres")
+    robot_clearance: float = Field(default=DRONE_CLEARANCE, ge=0, description="distance the drone's camera keeps from the surface, metres")
     # robot kind; the planar robot's settings
     robot: Literal["drone", "planar"] = "drone"
     planar: Optional[PlanarRobotSpec] = None
@@ -264,13 +276,13 @@ def auto_spec(
     mesh: trimesh.Trimesh,
     name: str,
     seed: int = 0,
-    clearance: float = 0.5,
+    clearance: float = DRONE_CLEARANCE,
     robot: str = "drone",
     camera_height: Optional[float] = None,
-    robot_radius: float = 0.3,
-    step: float = 0.5,
-    turn_deg: float = 30.0,
-    pitch_deg: float = 0.0,
+    robot_radius: float = PLANAR_ROBOT_RADIUS,
+    step: float = PLANAR_STEP,
+    turn_deg: float = PLANAR_TURN_DEG,
+    pitch_deg: float = PLANAR_PITCH_DEG,
 ) -> SceneSpec:
     """A spec derived from the mesh, with five start poses sampled from ``seed``.
 
@@ -390,10 +402,10 @@ def planar_spec(
     name: str,
     seed: int = 0,
     camera_height: Optional[float] = None,
-    robot_radius: float = 0.3,
-    step: float = 0.5,
-    turn_deg: float = 30.0,
-    pitch_deg: float = 0.0,
+    robot_radius: float = PLANAR_ROBOT_RADIUS,
+    step: float = PLANAR_STEP,
+    turn_deg: float = PLANAR_TURN_DEG,
+    pitch_deg: float = PLANAR_PITCH_DEG,
 ) -> SceneSpec:
     """A planar-robot spec for an indoor mesh.
 

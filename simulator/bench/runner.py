@@ -1,17 +1,13 @@
-"""``magician-bench``: the paper's evaluation protocol as one resumable command (DESIGN §8,
-supplementary B.1-B.3, Tables 6-9, Fig. 9-11).
-
-Scenes x strategies x start poses, plus one-at-a-time parameter sweeps (look-ahead N_d for
-Table 8, proxy density for Table 9, ...), each run a closed-loop episode over real Zenoh against
-a planner daemon: the one given by ``--connect``, or one this command starts on a free loopback
-port and stops at the end, also on Ctrl-C.
+"""The runs of ``magician-bench`` (:mod:`.cli`): scenes with their ground truth and novel views,
+one episode per run, the resumable ``results.jsonl``, the wall-time estimate, and the report
+rewritten after every run.
 
 Every finished run is one JSON line in ``DIR/results.jsonl``, keyed by what determines its result
 (scene and mesh hash, strategy, start, steps, seed, planner settings), so a re-run skips what is
 already there and an interrupted suite resumes where it stopped. A failed run (planner error,
 timeout) is written with its error, does not stop the suite, and is retried next time. After every
-run the report (:mod:`magician.simulator.report`) is rewritten under ``DIR``: tables, coverage
-curves, the std chart, trajectory figures and ``index.md``.
+run the report (:mod:`.report`) is rewritten under ``DIR``: tables, coverage curves, the std
+chart, trajectory figures and ``index.md``.
 
 Novel views (supplementary B.1) are selected once per scene from the seed, cached in
 ``DIR/novel_views/`` and given to every episode of that scene, so that every strategy is scored on
@@ -20,11 +16,9 @@ the same views.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
-import sys
 import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
@@ -33,23 +27,9 @@ from typing import Iterable, Optional, Sequence
 
 import numpy as np
 
-from . import report
-from .bench_config import (
-    INDOOR_SCENES,
-    OUTDOOR_SCENES,
-    RESULTS_FILE,
-    STRATEGIES,
-    SUITES,
-    SWEEPS,
-    BenchConfigError,
-    BenchError,
-    PlannerSettings,
-    Run,
-    Suite,
-    parse_sweep,
-    plan_runs,
-)
-from .bench_daemon import PlannerConnection
+from .config import RESULTS_FILE, SUITES, BenchConfigError, PlannerSettings, Run, Suite
+from .connection import PlannerConnection
+from .report import write_report
 from .report_rows import KINDS, STRATEGY_ORDER, load_results, successful
 
 
@@ -84,7 +64,7 @@ class BenchScenes:
 
     def scene(self, name: str):
         if name not in self._scenes:
-            from .scenes import load_scene
+            from ..scenes.library import load_scene
 
             try:
                 self._scenes[name] = load_scene(name, seed=self.seed)
@@ -94,7 +74,7 @@ class BenchScenes:
 
     def ground_truth(self, name: str) -> np.ndarray:
         if name not in self._gt:
-            from .ground_truth import visible_surface
+            from ..ground_truth import visible_surface
 
             t0 = time.perf_counter()
             self._gt[name] = visible_surface(self.scene(name), cache_dir=self.cache_dir, progress=self.progress)
@@ -122,8 +102,8 @@ def cached_novel_views(scene, gt: np.ndarray, folder: Path, seed: int, n_views: 
     """The scene's novel views (:func:`~magician.simulator.novel_views.select_novel_views`), from
     ``folder`` when already selected for this mesh, seed, count and ground truth, else selected
     and saved there (``.npz``: poses, packed visibility masks, a digest of the ground truth)."""
-    from .novel_views import NovelViews, select_novel_views
-    from .sensor import DepthSensor, RayCaster
+    from ..novel_views import NovelViews, select_novel_views
+    from ..rig import simulator_for
 
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / f"{scene.name}-{scene.hash}-seed{seed}-{n_views}x{candidates}.npz"
@@ -134,10 +114,8 @@ def cached_novel_views(scene, gt: np.ndarray, folder: Path, seed: int, n_views: 
                 seen = np.unpackbits(data["seen"], axis=1, count=len(gt)).astype(bool)
                 return NovelViews(poses=data["poses"], seen=seen)
     spec = scene.spec
-    caster = RayCaster(scene.mesh)
-    sensor = DepthSensor(scene.mesh, max_range=spec.sensor_range, caster=caster)
-    robot = spec.make_robot(scene.mesh, caster=caster)
-    views = select_novel_views(sensor, robot, gt, spec.bounds.min, spec.bounds.max, spec.coverage_epsilon,
+    rig = simulator_for(scene)
+    views = select_novel_views(rig.sensor, rig.robot, gt, spec.bounds.min, spec.bounds.max, spec.coverage_epsilon,
                                seed=seed, n_views=n_views, candidates=candidates)
     np.savez_compressed(path, poses=views.poses, seen=np.packbits(views.seen, axis=1), gt_digest=np.array(digest))
     return views
@@ -189,7 +167,7 @@ def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: Planner
     """Run one episode and return its row; a planner error becomes a row with ``error`` set."""
     from magician.client import PlannerError
 
-    from .episode import EpisodeConfig, run_episode
+    from ..episode import EpisodeConfig, run_episode
 
     scene = scenes.scene(run.scene)
     row = base_row(run, scene, suite)
@@ -264,7 +242,7 @@ class WallTimeEstimate:
         return ", ".join(f"{s} {np.mean(r):.2f} s/step" for s, r in per_strategy)
 
 
-def _duration(seconds: float) -> str:
+def duration_text(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h" if seconds >= 5400 else f"{seconds / 60:.0f} min" if seconds >= 90 else f"{seconds:.0f} s"
 
 
@@ -315,9 +293,9 @@ def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: Plan
         spent = earlier_s + time.perf_counter() - t_begin
         caveat = ("from every scene's own runs" if every_scene else
                   "rough: plan cost differs between scenes, refined once every scene has run")
-        log(f"[bench] estimate: {len(left)} run(s) to go, about {_duration(seconds + prep)} more; the whole suite "
-            f"about {_duration(spent + seconds + prep)} ({estimate.rates_text()}"
-            f"{f'; plus {_duration(prep)} of ground truth, novel views and reports' if prep >= 1 else ''}; {caveat})")
+        log(f"[bench] estimate: {len(left)} run(s) to go, about {duration_text(seconds + prep)} more; the whole suite "
+            f"about {duration_text(spent + seconds + prep)} ({estimate.rates_text()}"
+            f"{f'; plus {duration_text(prep)} of ground truth, novel views and reports' if prep >= 1 else ''}; {caveat})")
 
     def scene_of(row: dict):
         scene = scenes.scene(row["scene_source"]) if row["seed"] == scenes.seed else None
@@ -337,13 +315,13 @@ def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: Plan
             else:
                 finished += 1
             t_report = time.perf_counter()
-            report.write_report(out_dir, store.rows, scene_of=scene_of, only_scenes=[names[run.scene]],
+            write_report(out_dir, store.rows, scene_of=scene_of, only_scenes=[names[run.scene]],
                                 notes=suite_notes(store.rows))
             report_s.append(time.perf_counter() - t_report)
             left = list(pending[i + 1:])
             seconds = estimate.remaining_s(left, names)
             if seconds is not None:
-                bar.set_postfix_str(f"left ≈ {_duration(seconds)}")
+                bar.set_postfix_str(f"left ≈ {duration_text(seconds)}")
             announce(left)
             bar.update(1)
     except KeyboardInterrupt as exc:
@@ -360,7 +338,7 @@ def rebuild_report(out_dir: Path) -> Path:
     """``--report-only``: every table and figure from ``results.jsonl`` (scenes regenerated from
     their names and seeds for the trajectory figures; a scene whose mesh hash no longer matches
     the rows is not drawn)."""
-    from .scenes import load_scene
+    from ..scenes.library import load_scene
 
     rows = load_results(out_dir / RESULTS_FILE)
     if not rows:
@@ -377,147 +355,10 @@ def rebuild_report(out_dir: Path) -> Path:
             cache[name] = scene if scene is not None and scene.hash == row["scene_hash"] else None
         return cache[name]
 
-    return report.write_report(out_dir, rows, scene_of=scene_of, notes=suite_notes(rows))
+    return write_report(out_dir, rows, scene_of=scene_of, notes=suite_notes(rows))
 
 
 def suite_notes(rows: Iterable[dict]) -> list[str]:
     """Index-page lines describing the suites the rows came from."""
     names = sorted({r.get("suite") for r in rows if r.get("suite")})
     return [f"- Suite **{name}**: {SUITES[name].description}." for name in names if name in SUITES]
-
-
-# ---------------------------------------------------------------- CLI
-
-
-def build_parser() -> argparse.ArgumentParser:
-    epilog = "suites:\n" + "\n".join(f"  {s.name}: {s.description}" for s in SUITES.values())
-    epilog += "\n\nsweep parameters (applied to the strategies in brackets only):\n" + "\n".join(
-        f"  {p.name} [{', '.join(p.strategies)}]: {p.help}" for p in SWEEPS.values())
-    parser = argparse.ArgumentParser(
-        prog="magician-bench", formatter_class=argparse.RawDescriptionHelpFormatter, epilog=epilog,
-        description="Benchmark the planner strategies with the paper's protocol: scenes x strategies x start poses "
-        "(x parameter sweeps), closed-loop over Zenoh. Resumable: finished runs in DIR/results.jsonl are skipped. "
-        "Writes tables (supplementary Tables 6-9 layout), coverage curves, the Fig. 9 std chart, trajectory figures "
-        "and DIR/index.md.")
-    parser.add_argument("--suite", choices=sorted(SUITES), default="default", help="run set (default: %(default)s)")
-    parser.add_argument("--scenes", nargs="+", default=None, metavar="SCENE",
-                        help="scenes instead of the suite's: built-in names (outdoor: "
-                        f"{', '.join(OUTDOOR_SCENES)}; indoor: {', '.join(INDOOR_SCENES)}) or mesh files")
-    parser.add_argument("--strategies", nargs="+", default=None, choices=STRATEGIES, help="strategies instead of the suite's")
-    parser.add_argument("--starts", type=int, default=None, help="use start poses 0..N-1 (default: the suite's)")
-    parser.add_argument("--steps", type=int, default=None, help="moves per episode (default: the suite's)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the scenes, sessions and novel views (default: %(default)s)")
-    parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
-                        help="also run NAME at each value, others at the suite's settings (repeatable; see below)")
-    target = parser.add_mutually_exclusive_group()
-    target.add_argument("--connect", default=None, metavar="ENDPOINT",
-                        help="use a running daemon at this Zenoh endpoint instead of starting one")
-    target.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"),
-                        help="device of the daemon magician-bench starts (default: %(default)s)")
-    parser.add_argument("--planner", default=None, help="planner name of the daemon (default: 'default' with --connect)")
-    parser.add_argument("--daemon-threads", type=int, default=None, metavar="N",
-                        help="torch threads of the daemon magician-bench starts (OMP_NUM_THREADS; default: the "
-                        "environment's, else the daemon's own default of 1, which was 1.1x faster end to end than 2 "
-                        "on an idle 2-core machine and 30x faster on a busy one)")
-    parser.add_argument("--out", default=None, metavar="DIR", help="output folder (default: runs/bench/<suite>)")
-    parser.add_argument("--no-novel-views", action="store_true", help="skip the novel-view evaluation")
-    parser.add_argument("--report-only", action="store_true", help="rebuild the report from DIR/results.jsonl, run nothing")
-    parser.add_argument("--plan-timeout", type=float, default=300.0, help="seconds one plan may take (default: %(default)s)")
-    parser.add_argument("--cache-dir", default=None, help="ground-truth cache folder (default: ~/.cache/magician)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return parser
-
-
-def suite_from_args(args) -> Suite:
-    """The suite with the command line's overrides, validated."""
-    suite = SUITES[args.suite]
-    changes = {}
-    if args.scenes:
-        changes["scenes"] = tuple(dict.fromkeys(args.scenes))
-    if args.strategies:
-        changes["strategies"] = tuple(dict.fromkeys(args.strategies))
-    if args.starts is not None:
-        if not 1 <= args.starts <= 5:
-            raise BenchConfigError(f"--starts must be 1..5 (the scenes have five start poses), got {args.starts}")
-        changes["starts"] = args.starts
-    if args.steps is not None:
-        if args.steps < 1:
-            raise BenchConfigError(f"--steps must be at least 1, got {args.steps}")
-        changes["steps"] = args.steps
-    return dataclasses.replace(suite, **changes)
-
-
-def _raise_terminated(signum, frame) -> None:
-    raise Terminated()
-
-
-def main(argv: Optional[Sequence[str]] = None) -> int:
-    import signal
-    import threading
-
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if threading.current_thread() is not threading.main_thread():
-        return _main(args)
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
-    try:
-        return _main(args)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _main(args) -> int:
-    out_dir = Path(args.out or f"runs/bench/{args.suite}")
-    try:
-        if args.report_only:
-            index = rebuild_report(out_dir)
-            print(f"[bench] wrote {index} and {out_dir / report.TABLES_FILE}")
-            return 0
-        suite = suite_from_args(args)
-        sweeps = dict(parse_sweep(text) for text in args.sweep)
-        for name in sweeps:
-            if not set(SWEEPS[name].strategies) & set(suite.strategies):
-                raise BenchConfigError(f"--sweep {name} applies to {', '.join(SWEEPS[name].strategies)}, "
-                                       "none of which is among the strategies")
-        if args.planner is not None:
-            from magician.schemas.keys import check_name
-
-            try:
-                check_name(args.planner)
-            except ValueError as exc:
-                raise BenchConfigError(str(exc)) from None
-        runs = plan_runs(suite, args.seed, sweeps)
-        scenes = BenchScenes(args.seed, out_dir, args.cache_dir, suite.novel_views, suite.novel_candidates,
-                             novel_views=not args.no_novel_views, progress=not args.no_progress)
-        for name in suite.scenes:
-            if scenes.scene(name).spec.n_starts < suite.starts:
-                raise BenchConfigError(f"scene {name} has only {scenes.scene(name).spec.n_starts} start poses")
-        out_dir.mkdir(parents=True, exist_ok=True)
-        print(f"[bench] {suite.description}" if not (args.scenes or args.strategies or args.starts or args.steps)
-              else f"[bench] suite {suite.name} with {', '.join(suite.scenes)}; {', '.join(suite.strategies)}; "
-              f"{suite.starts} starts; {suite.steps} steps")
-        if not args.plan_timeout > 0:
-            raise BenchConfigError(f"--plan-timeout must be positive, got {args.plan_timeout}")
-        if args.daemon_threads is not None and (args.connect or args.daemon_threads < 1):
-            raise BenchConfigError("--daemon-threads wants N >= 1 and applies only to the daemon magician-bench starts")
-        with PlannerConnection(args.connect, args.planner, args.device, out_dir, threads=args.daemon_threads) as connection:
-            outcome = run_bench(suite, runs, out_dir, connection, scenes, plan_timeout=args.plan_timeout,
-                                progress=not args.no_progress)
-        if outcome.interrupted:
-            return 143 if outcome.interrupted == "SIGTERM" else 130
-        print(f"[bench] {outcome.finished} runs finished, {outcome.failed} failed, {outcome.skipped} skipped "
-              f"in {_duration(outcome.wall_s)}; report: {out_dir / report.INDEX_FILE}")
-        return 1 if outcome.failed else 0
-    except BenchConfigError as exc:
-        print(f"magician-bench: {exc}", file=sys.stderr)
-        return 2
-    except BenchError as exc:
-        print(f"magician-bench: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt as exc:  # before the first run (loading scenes, starting the daemon)
-        print("magician-bench: interrupted", file=sys.stderr)
-        return 143 if isinstance(exc, Terminated) else 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import os
 import subprocess
-import time
 from pathlib import Path
 from typing import Optional
 
-from .bench_config import BenchError
+from ..daemon import loopback_endpoint, start_daemon, stop_daemon, wait_until_ready
+from .config import BenchError
 
 
 class PlannerConnection:
@@ -39,11 +39,9 @@ class PlannerConnection:
             self._drop_client()  # the daemon died: its endpoint is gone
         if self._client is not None:
             return self._client
-        from .demo import free_loopback_port, start_daemon
-
         endpoint, log = self.connect, None
         if self.owns_daemon:
-            endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+            endpoint = loopback_endpoint()
             self.log_dir.mkdir(parents=True, exist_ok=True)
             log = self.log_dir / ("service.log" if self.starts == 0 else f"service.{self.starts}.log")
             env = None
@@ -55,23 +53,15 @@ class PlannerConnection:
             self.process = start_daemon(endpoint, self.planner, self.device, log, env=env)
             self.starts += 1
         client = PlannerClient(connect=endpoint, planner=self.planner)
-        deadline = time.monotonic() + self.ready_timeout
         try:
-            while True:  # in steps, so that a daemon of ours that exits at once is reported at once
-                try:
-                    client.wait_until_ready(timeout=1.0)
-                    break
-                except PlannerUnavailable:
-                    if time.monotonic() > deadline or (self.owns_daemon and self.process.poll() is not None):
-                        raise
+            # in steps, so that a daemon of ours that exits at once is reported at once
+            wait_until_ready(client, self.ready_timeout, self.process if self.owns_daemon else None)
             self.health = client.health(timeout=10.0)
         except PlannerUnavailable:
             client.close()
             if not self.owns_daemon:
                 raise BenchError(f"no planner {self.planner!r} at {endpoint} within {self.ready_timeout:g} s: "
                                  f"is magician-service --planner {self.planner} running there?") from None
-            from .demo import stop_daemon
-
             died = self.process.poll() is not None
             code = stop_daemon(self.process)
             self.process = None
@@ -88,8 +78,6 @@ class PlannerConnection:
             self._client = None
 
     def close(self) -> None:
-        from .demo import stop_daemon
-
         self._drop_client()
         if self.process is not None:
             stop_daemon(self.process)

@@ -59,7 +59,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from magician.schemas import Box
 
-from .scene_spec import SceneSpec
+from .mesh import Scene, load_mesh, mesh_hash
+from .spec import SceneSpec
 
 SETTINGS_FILE = "settings.json"
 DEFAULT_SCALE_FACTOR = 10.0
@@ -197,14 +198,12 @@ def find_mesh(folder: str | Path) -> Path:
     raise ValueError(f"{folder} holds no mesh file (looked for {', '.join(MESH_SUFFIXES)})")
 
 
-def load_macarons_scene(folder: str | Path, scale_factor: Optional[float] = None, truncate_camera_box: bool = False):
-    """A :class:`~magician.simulator.scenes.Scene` from an official scene folder, in Z-up metres.
+def load_macarons_scene(folder: str | Path, scale_factor: Optional[float] = None, truncate_camera_box: bool = False) -> Scene:
+    """A :class:`~.mesh.Scene` from an official scene folder, in Z-up metres.
 
     The scene is named after the folder; the spec comes from ``settings.json``
     (:func:`spec_from_settings`), the mesh is converted with the same axes and scale.
     """
-    from .scenes import Scene, load_mesh, mesh_hash
-
     folder = Path(folder)
     if not is_macarons_folder(folder):
         raise ValueError(f"{folder} is not a MACARONS scene folder: it has no {SETTINGS_FILE}")

@@ -7,12 +7,12 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 
-from magician.schemas import PlannerOptions, PlanParams
+from magician.schemas import STRATEGY_NAMES, PlannerOptions, PlanParams
 from magician.schemas.messages import PLANNING_SCALE
 
 OUTDOOR_SCENES = ("castle", "fortress", "cathedral", "bridge", "lattice_tower", "amphitheatre", "statue")
 INDOOR_SCENES = ("indoor_simple", "indoor_normal", "indoor_hard", "indoor_insane")
-STRATEGIES = ("magician", "greedy", "frontier", "random")
+STRATEGIES = STRATEGY_NAMES
 RESULTS_FILE = "results.jsonl"
 
 
@@ -141,7 +141,7 @@ class Run:
     sweep: tuple[tuple[str, float], ...] = ()
 
     def key(self, scene) -> str:
-        """The key of this run on ``scene`` (its loaded :class:`~magician.simulator.scenes.Scene`)."""
+        """The key of this run on ``scene`` (its loaded :class:`~magician.simulator.scenes.mesh.Scene`)."""
         return run_key(scene.name, scene.hash, self.strategy, self.start, self.steps, self.seed, self.settings.as_dict())
 
     def label(self) -> str:

@@ -141,7 +141,7 @@ def render_oblique(scene, pose: np.ndarray, intrinsics, cut_z: Optional[float] =
     clipping plane that opens an indoor floor like a doll's house."""
     from magician.schemas import pixel_rays
 
-    from .sensor import DepthSensor
+    from ..sensor import DepthSensor
 
     sensor = DepthSensor(scene.mesh, intrinsics, max_range=1e6)
     rays = pixel_rays(intrinsics).reshape(-1, 3)
@@ -181,27 +181,39 @@ def plot_trajectory(row: dict, scene, path: str | Path) -> Path:
     """Two panels of one run (supplementary Figs. 10-11): the path over the top-down footprint, and
     the path projected into an oblique ray-cast view of the mesh, both coloured by step; in the
     oblique view the stretches hidden behind the scene are drawn faint."""
-    from matplotlib.collections import LineCollection
-
-    from magician.schemas import Intrinsics
-
-    from .plots import _footprint
-
     plt = _pyplot()
     poses = np.asarray(row["poses"], dtype=float)
     xyz = poses[:, :3, 3]
     steps = np.arange(len(xyz))
     norm = plt.Normalize(0, max(1, len(xyz) - 1))
     cut = cutaway_height(scene)
-    spec = scene.spec
 
     fig, (ax_top, ax_obl) = plt.subplots(1, 2, figsize=(13, 5.4), gridspec_kw={"width_ratios": [1, 1.25]})
+    _draw_top_down(ax_top, scene, xyz, steps, norm, cut)
+    _draw_oblique(ax_obl, plt, scene, xyz, steps, norm, cut)
+    sm = plt.cm.ScalarMappable(cmap="viridis", norm=norm)
+    fig.colorbar(sm, ax=ax_obl, label="step", shrink=0.8)
+    fig.suptitle(f"{row['scene']}: {row['strategy']} from start {row['start']}, {len(xyz) - 1} steps, "
+                 f"final coverage {row['final_coverage']:.3f}, {row['refused_moves']} refused")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
 
+
+def _draw_top_down(ax_top, scene, xyz: np.ndarray, steps: np.ndarray, norm, cut: Optional[float]) -> None:
+    """The left panel of :func:`plot_trajectory`: the path over the footprint, bounds and robot area."""
+    from matplotlib.collections import LineCollection
+
+    from ..plots import draw_footprint
+
+    spec = scene.spec
     # Top-down: the footprint of what lies below the cut, and the walls' section at the cut.
     mesh = scene.mesh
     if cut is not None:
         mesh = mesh.submesh([np.flatnonzero(mesh.triangles_center[:, 2] < cut)], append=True)
-    _footprint(ax_top, mesh)
+    draw_footprint(ax_top, mesh)
     if cut is not None:
         import trimesh
 
@@ -221,6 +233,14 @@ def plot_trajectory(row: dict, scene, path: str | Path) -> Path:
     ax_top.set(xlabel="x (m)", ylabel="y (m)", title=f"top-down{' (cut at z = %.1f m)' % cut if cut is not None else ''}")
     ax_top.legend(loc="upper center", bbox_to_anchor=(0.5, -0.11), ncol=4, fontsize=8, frameon=False)
 
+
+def _draw_oblique(ax_obl, plt, scene, xyz: np.ndarray, steps: np.ndarray, norm, cut: Optional[float]) -> None:
+    """The right panel of :func:`plot_trajectory`: the path projected into an oblique ray-cast view."""
+    from matplotlib.collections import LineCollection
+
+    from magician.schemas import Intrinsics
+
+    spec = scene.spec
     # Oblique: a ray-cast view from above and behind, the path projected into it.
     intrinsics = Intrinsics.from_vertical_fov(720, 480, 45.0)
     elevation = 55.0 if cut is not None else 35.0
@@ -258,12 +278,3 @@ def plot_trajectory(row: dict, scene, path: str | Path) -> Path:
         ax_obl.set_ylim(min(intrinsics.height, vs.max() + pad), max(0, vs.min() - pad))
     ax_obl.set_axis_off()
     ax_obl.set_title("oblique ray-cast view (faint: path behind the scene)")
-    sm = plt.cm.ScalarMappable(cmap="viridis", norm=norm)
-    fig.colorbar(sm, ax=ax_obl, label="step", shrink=0.8)
-    fig.suptitle(f"{row['scene']}: {row['strategy']} from start {row['start']}, {len(xyz) - 1} steps, "
-                 f"final coverage {row['final_coverage']:.3f}, {row['refused_moves']} refused")
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path

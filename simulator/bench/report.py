@@ -1,6 +1,6 @@
 """The benchmark report: tables in the layout of the paper's supplementary Tables 6-9, figures and
 an index page, all rebuilt from ``results.jsonl`` (one JSON object per run, see
-:mod:`magician.simulator.bench`).
+:mod:`.runner`).
 
 Everything here is a pure function of the rows (plus the scene meshes for the trajectory figures),
 so ``magician-bench --report-only`` gives exactly what the runs wrote.

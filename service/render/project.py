@@ -1,6 +1,4 @@
-"""Stage 1 of the tensor renderer (:mod:`magician.service.render`): Gaussians grouped in spatial
-blocks for culling, and their projection into B views as depth-sorted splats. The compiled
-renderer shares the block culling (:func:`visible_blocks`)."""
+"""Culling blocks of Gaussians (shared by both compositors) and their projection into views as sorted splats."""
 
 from __future__ import annotations
 
@@ -13,7 +11,7 @@ from torch import Tensor
 
 from magician.schemas import Intrinsics
 
-from .render import _INDEX_BITS, _Z_BITS, LOG_ALPHA_MIN
+from .settings import _INDEX_BITS, _Z_BITS, LOG_ALPHA_MIN, RenderSettings
 
 
 @dataclass
@@ -36,8 +34,8 @@ class GaussianBlocks:
 
 
 def gaussian_blocks(means: Tensor, opacities: Tensor, scale: float) -> GaussianBlocks:
-    """The culling blocks :func:`render_batch` uses for N Gaussians ([N, 3] means, [N] opacities) of
-    std ``scale``; pass them back as ``render_batch(..., blocks=)`` to render them again."""
+    """The culling blocks :func:`magician.service.render.render_batch` uses for N Gaussians ([N, 3] means,
+    [N] opacities) of std ``scale``; pass them back as ``render_batch(..., blocks=)`` to render them again."""
     return build_blocks(means.to(torch.float32).reshape(-1, 3), opacities.to(torch.float32).reshape(-1), cell=8.0 * scale)
 
 
@@ -99,18 +97,10 @@ def jacobian_clamp(intrinsics: Intrinsics, fov_clamp: Optional[float]) -> tuple[
             -((fov_clamp - 1) / 2 * H + cy) / fy, ((fov_clamp + 1) / 2 * H - cy) / fy)
 
 
-def visible_blocks(
-    scale: float,
-    w2c: Tensor,
-    intrinsics: Intrinsics,
-    blocks: GaussianBlocks,
-    *,
-    near: float,
-    max_range: float,
-    dilation: float,
-    fov_clamp: Optional[float],
-) -> Tensor:
+def visible_blocks(scale: float, w2c: Tensor, intrinsics: Intrinsics, blocks: GaussianBlocks,
+                   settings: RenderSettings) -> Tensor:
     """[B, K] bool: block k may hold a Gaussian whose footprint reaches view b (conservative)."""
+    near, max_range, dilation, fov_clamp = settings.near, settings.max_range, settings.dilation, settings.fov_clamp
     fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
     W, H = intrinsics.width, intrinsics.height
     R, t = w2c[:, :3, :3], w2c[:, :3, 3]
@@ -141,20 +131,16 @@ def project_gaussians(
     w2c: Tensor,
     intrinsics: Intrinsics,
     blocks: GaussianBlocks,
-    *,
-    near: float,
-    max_range: float,
-    dilation: float,
-    fov_clamp: Optional[float],
+    settings: RenderSettings,
 ) -> Splats:
     """Project N Gaussians ([N, 3] ``means``, [N] ``opacities``) into B views (``w2c`` [B, 4, 4])."""
+    near, max_range, dilation, fov_clamp = settings.near, settings.max_range, settings.dilation, settings.fov_clamp
     device = means.device
     B = w2c.shape[0]
     fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
     W, H = intrinsics.width, intrinsics.height
 
-    keep = visible_blocks(scale, w2c, intrinsics, blocks, near=near, max_range=max_range, dilation=dilation,
-                          fov_clamp=fov_clamp)
+    keep = visible_blocks(scale, w2c, intrinsics, blocks, settings)
     pair_view, pair_block = keep.nonzero(as_tuple=True)
     counts = blocks.count.index_select(0, pair_block)
     rep = torch.repeat_interleave(counts)

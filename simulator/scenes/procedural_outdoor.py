@@ -1,5 +1,5 @@
-"""Outdoor landmark generators in the spirit of Macarons++ (a fortress, a cathedral, an arched bridge,
-a lattice tower, an amphitheatre, a statue), each a :class:`~.procedural.PartsScene`.
+"""Outdoor landmark generators in the spirit of Macarons++ (the castle, a fortress, a cathedral, an
+arched bridge, a lattice tower, an amphitheatre, a statue), each a :class:`~.procedural.PartsScene`.
 
 Every generator is ``fn(seed=0, <one size knob>) -> PartsScene``: the knob sets the overall metric
 scale and the seed jitters proportions and picks variants, so one seed always gives the same mesh.
@@ -11,10 +11,11 @@ surfaces that can only be seen from a few places (under arches, behind arcades, 
 from __future__ import annotations
 
 import numpy as np
+import trimesh
 
 from .procedural import (
-    Part, PartsScene, arch, box, convex_part, cylinder, dome, ellipsoid, frustum, gable_roof, prism, ring, slab,
-    strut,
+    Part, PartsScene, arch, box, convex_part, cylinder, dome, ellipsoid, frustum, gable_roof, mesh_part, prism, ring,
+    slab, strut,
 )
 
 
@@ -70,6 +71,88 @@ def _merlons(a: np.ndarray, b: np.ndarray, z_top: float, offset: float, size: fl
             (size, 0.8 * size, 1.2 * size), _yaw_of(a, b), "merlon")
         for i in range(count)
     ]
+
+
+# ---------------------------------------------------------------- castle
+
+
+def _castle_merlons(start: np.ndarray, end: np.ndarray, z_top: float, thickness: float, size: float = 1.0) -> list[Part]:
+    """The castle's battlements: axis-aligned blocks of ``size`` metres every ``2 * size`` along the
+    wall top from ``start`` to ``end`` (xy; the castle's walls run along x or y), ``thickness`` deep."""
+    length = float(np.linalg.norm(end - start))
+    along = (end - start) / length
+    count = int(length // (2 * size))
+    blocks = []
+    for i in range(count):
+        c = start + along * (size * (2 * i + 1) + (length - 2 * size * count) / 2)
+        extent = (size, thickness, size * 1.2) if abs(along[0]) > 0.5 else (thickness, size, size * 1.2)
+        blocks.append(box((c[0], c[1], z_top + size * 0.6), extent, label="merlon"))
+    return blocks
+
+
+def _castle_tower(x: float, y: float, radius: float, height: float, roof_height: float) -> list[Part]:
+    """Round tower with a conical roof overhanging its wall a little.
+
+    Not :func:`_round_tower` (the shared :func:`~.procedural.cylinder` and
+    :func:`~.procedural.frustum`): those are convex hulls, whose caps and base have no centre
+    vertex. These are trimesh's own cylinder and cone (24 sections, caps fanned around a centre
+    vertex), which the castle was first built from: other vertices and faces would change its mesh
+    hash, which keys every benchmark result and ground-truth cache recorded on it."""
+    wall = trimesh.creation.cylinder(radius=radius, height=height, sections=24).apply_translation([x, y, height / 2.0])
+    roof = trimesh.creation.cone(radius=radius * 1.15, height=roof_height, sections=24).apply_translation([x, y, height])
+    return [mesh_part(wall, "tower"), mesh_part(roof, "roof")]
+
+
+def castle(seed: int = 0) -> PartsScene:
+    """A castle on a ground slab: ~40 x 40 m of curtain walls with battlements around a courtyard,
+    a gate (a tunnel through the south wall between two gate towers), four round corner towers with
+    conical roofs (~20 m to the tip) and a tall keep with a turret. Concave and self-occluding.
+
+    The ground's top face is z = 0. ``seed`` jitters the proportions by up to ~10 %; the same seed
+    always gives the same mesh. About 2.3k triangles.
+    """
+    j = _Jitter(seed)
+    half = j(18.0)  # curtain-wall centre line: a square of side 2 * half
+    wall_t, wall_h = 2.0, j(10.0)
+    gate_w, gate_h = j(5.0), j(6.0)
+    tower_r, tower_h, roof_h = j(3.5), j(15.0), j(6.0)
+    margin = j(4.0)  # ground around the walls
+
+    # Ground slab, 0.5 m thick, top at z = 0.
+    ground = 2 * (half + tower_r + margin)
+    parts = [box((0.0, 0.0, -0.25), (ground, ground, 0.5), label="ground")]
+
+    # Curtain walls; the south one (y = -half) is split around the gate and bridged by a lintel.
+    side = 2 * half
+    parts += [box((0.0, half, wall_h / 2), (side, wall_t, wall_h), label="wall"),  # north
+              box((half, 0.0, wall_h / 2), (wall_t, side, wall_h), label="wall"),  # east
+              box((-half, 0.0, wall_h / 2), (wall_t, side, wall_h), label="wall")]  # west
+    seg = half - gate_w / 2
+    for sign in (-1.0, 1.0):
+        parts.append(box((sign * (gate_w / 2 + seg / 2), -half, wall_h / 2), (seg, wall_t, wall_h), label="wall"))
+    parts.append(box((0.0, -half, (gate_h + wall_h) / 2), (gate_w, wall_t, wall_h - gate_h), label="lintel"))
+
+    corners = [np.array(c, dtype=float) for c in ((-half, -half), (half, -half), (half, half), (-half, half))]
+    for a, b in zip(corners, corners[1:] + corners[:1]):
+        parts += _castle_merlons(a, b, wall_h, wall_t)
+
+    # Corner towers and two smaller gate towers.
+    for cx, cy in corners:
+        parts += _castle_tower(cx, cy, tower_r, tower_h, roof_h)
+    for sign in (-1.0, 1.0):
+        parts += _castle_tower(sign * (gate_w / 2 + 1.8), -half - 1.0, 1.8, wall_h + 3.0, 3.0)
+
+    # Keep: a tall block north of the courtyard centre, with battlements and a corner turret.
+    kx, ky = j(12.0), j(10.0)
+    kh = j(16.0)
+    kc = np.array([0.0, half - wall_t / 2 - ky / 2 - j(3.0)])
+    parts.append(box((kc[0], kc[1], kh / 2), (kx, ky, kh), label="keep"))
+    keep_corners = [kc + np.array(o) * [kx / 2, ky / 2] for o in ((-1, -1), (1, -1), (1, 1), (-1, 1))]
+    for a, b in zip(keep_corners, keep_corners[1:] + keep_corners[:1]):
+        parts += _castle_merlons(a, b, kh, 1.0, size=0.8)
+    tx, ty = keep_corners[1]
+    parts += _castle_tower(tx, ty, 1.6, kh + 2.0, 3.5)
+    return PartsScene(name="castle", parts=parts)
 
 
 # ---------------------------------------------------------------- fortress

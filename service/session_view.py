@@ -1,0 +1,83 @@
+"""The contract between a session and its strategy: what a strategy reads, what it returns.
+
+A strategy is a function ``(view, params, return_beams) -> PlanOutcome``. It reads a
+:class:`SessionView` and changes nothing; everything a plan changes in the session is in the
+:class:`PlanUpdate` it returns, which the session applies in one place
+(:meth:`~magician.service.session_state.SessionState.plan`). A plan is therefore a pure function of
+the view, and a journal that records the updates can replay a session exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, Callable
+
+import numpy as np
+
+from magician.schemas import PlanParams, PlanResult, SessionSpec
+
+if TYPE_CHECKING:
+    from .occupancy import OccupancyModel
+    from .proxies import ProxyPoints
+    from .surface_map import SurfaceMap
+
+Segment = tuple[np.ndarray, np.ndarray]
+"""(start, end) camera centres of a move, [3] float64 each."""
+
+
+@dataclass(frozen=True)
+class SessionView:
+    """What a strategy may read of a session. The map, proxies and occupancy model are the
+    session's own objects, shared to avoid copying millions of points: read them, never write."""
+
+    spec: SessionSpec
+    camera_poses: tuple[np.ndarray, ...]
+    """[4, 4] camera-to-world of every integrated frame, oldest first (at least one)."""
+    map: "SurfaceMap"
+    proxies: "ProxyPoints"
+    occupancy: "OccupancyModel"
+    refused_segments: tuple[Segment, ...]
+    """Moves the robot was sent and did not make."""
+    collision_radius: float
+    first_plan_gain: float | None
+    """Best accumulated gain of the first plan that found any: the reference of 'explored'."""
+    n_plans: int
+    rng_state: dict[str, Any]
+    """State of the session's bit generator; :meth:`rng` gives a generator to draw from."""
+
+    @property
+    def current_pose(self) -> np.ndarray:
+        return self.camera_poses[-1]
+
+    def rng(self) -> np.random.Generator:
+        """A new generator at the session's state: draws from it reach the session only through
+        :attr:`PlanUpdate.rng_state`, so a failed plan draws nothing."""
+        generator = np.random.default_rng()
+        generator.bit_generator.state = self.rng_state
+        return generator
+
+
+@dataclass(frozen=True)
+class PlanUpdate:
+    """Everything a plan changes in its session (besides counting it)."""
+
+    rng_state: dict[str, Any] | None = None
+    """The bit generator's state after the plan's draws; ``None``: it drew nothing."""
+    first_plan_gain: float | None = None
+    """Set the reference of 'explored' (only when the session has none yet)."""
+    sent: Segment | None = None
+    """The first move of the trajectory, from the current camera centre: a frame that arrives still
+    at its start means the robot refused it."""
+
+
+@dataclass(frozen=True)
+class PlanOutcome:
+    """A strategy's answer: the reply for the client and the update for the session."""
+
+    result: PlanResult
+    update: PlanUpdate
+
+
+Strategy = Callable[[SessionView, PlanParams, bool], PlanOutcome]
+"""``(view, params, return_beams) -> PlanOutcome``; never raises for a scene it cannot plan in,
+it returns a status and a reason instead."""
