@@ -12,13 +12,11 @@ from __future__ import annotations
 
 import math
 from functools import partial
-from typing import Callable, Optional
+from typing import Any
 
 import torch
-from torch import Tensor
 
-from magician.schemas import Intrinsics
-from magician.service.render import GaussianBlocks, RenderOutput, RenderSettings
+from magician.service.render import RenderOutput, RenderSettings
 from magician.service.render.dispatch import render_views
 from magician.service.render.project import Splats
 from magician.service.render.settings import ALPHA_MAX, LOG_ALPHA_MIN, PAD, T_MEDIAN
@@ -30,21 +28,10 @@ TILE_GAUSSIANS = 16
 """Splats composited per tile per round."""
 
 
-def render_batch_tiles(
-    means: Tensor,
-    opacities: Tensor,
-    scale: float,
-    c2w: Tensor,
-    intrinsics: Intrinsics,
-    settings: RenderSettings = RenderSettings(),
-    *,
-    novelty: Optional[Tensor] = None,
-    pixel_weight: Optional[Callable[[Tensor], Tensor]] = None,
-    blocks: Optional[GaussianBlocks] = None,
-) -> RenderOutput:
-    """:func:`magician.service.render.render_batch` with the tile compositor (``settings.method`` is not read)."""
-    return render_views(partial(render_chunk, compositor=composite_tiles), means, opacities, scale, c2w, intrinsics,
-                        settings, novelty=novelty, pixel_weight=pixel_weight, blocks=blocks)
+def render_batch_tiles(*args: Any, **kwargs: Any) -> RenderOutput:
+    """:func:`magician.service.render.render_batch` with the tile compositor, same arguments
+    (``settings.method`` is not read)."""
+    return render_views(partial(render_chunk, compositor=composite_tiles), *args, **kwargs)
 
 
 def composite_tiles(splats: Splats, B: int, H: int, W: int, settings: RenderSettings) -> tuple[Canvas, Fragments, dict]:

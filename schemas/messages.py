@@ -101,7 +101,7 @@ class SessionSpec(WireModel):
         default=None, description="intrinsics of planning renders; default: the sensor's at 1/8 resolution"
     )
     sensor_range: float = Field(default=40.0, gt=0.0, description="depth beyond this is ignored, metres")
-    strategy: str = Field(default="magician", min_length=1, max_length=64, description="magician, greedy, frontier or random")
+    strategy: str = Field(default="magician", min_length=1, max_length=64, description=f"one of {', '.join(STRATEGY_NAMES)}")
     params: PlanParams = Field(default_factory=PlanParams)
     seed: int = Field(default=0, ge=0, lt=2**63)
     planner: PlannerOptions = Field(default_factory=PlannerOptions)

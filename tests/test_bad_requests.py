@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from magician.schemas import (
+    ENCODING,
     MAX_DEPTH_PIXELS,
     PROTOCOL_VERSION,
     CreateSessionRequest,
@@ -34,7 +35,7 @@ H, W = 48, 64  # the small specs' sensor resolution
 
 def raw_call(zenoh_session, key: str, payload: bytes | None, timeout: float = 10.0) -> tuple[bool, dict]:
     """One raw query: (ok, decoded body)."""
-    for reply in zenoh_session.get(key, payload=payload, encoding="application/msgpack", timeout=timeout):
+    for reply in zenoh_session.get(key, payload=payload, encoding=ENCODING, timeout=timeout):
         if reply.ok is not None:
             return True, unpack(reply.ok.payload.to_bytes())
         return False, unpack(reply.err.payload.to_bytes())

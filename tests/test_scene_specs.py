@@ -424,3 +424,15 @@ def test_sim_run_takes_pose_noise():
     config = episode_config(args)
     assert (config.pose_noise_m, config.pose_noise_deg) == (0.5, 3.0)
     assert episode_config(build_parser().parse_args(["run"])).pose_noise_m == 0.0
+
+
+def test_the_rig_of_a_scene_gives_each_robot_kind_its_own_safety_layer():
+    from magician.simulator.rig import simulator_for
+    from magician.simulator.robot import Robot
+
+    planar, drone = load_scene("indoor_simple"), load_scene("statue")
+    for scene, kind in ((planar, PlanarRobot), (drone, Robot)):
+        rig = simulator_for(scene)
+        assert type(rig.robot) is kind
+        assert rig.sensor.max_range == scene.spec.sensor_range
+        assert rig.robot.caster is rig.caster and rig.sensor.caster is rig.caster  # one BVH per scene

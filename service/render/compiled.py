@@ -23,7 +23,6 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
-from typing import Callable, Optional
 
 import numpy as np
 import torch
@@ -31,8 +30,8 @@ from torch import Tensor
 
 from magician.schemas import Intrinsics
 
-from .project import GaussianBlocks, jacobian_clamp, visible_blocks
-from .settings import _INDEX_BITS, ALPHA_MAX, ALPHA_MIN, LOG_ALPHA_MIN, T_MEDIAN, RenderOutput, RenderSettings
+from .project import RenderCall, jacobian_clamp, visible_blocks
+from .settings import _INDEX_BITS, ALPHA_MAX, ALPHA_MIN, LOG_ALPHA_MIN, T_MEDIAN, RenderOutput
 
 try:  # optional: the planner runs without it (tensor path)
     import numba
@@ -49,32 +48,27 @@ FRAGMENT_BUDGET = 8_000_000
 """Fragments reserved at once (13 bytes each): views are composited in groups whose worst case fits,
 so memory stays bounded however close a Gaussian comes to a camera."""
 
-# numba's default (workqueue) threading layer must not be entered from two threads at once, and the
-# daemon answers queries on several threads. Kernels take milliseconds, so one lock costs nothing.
+# numba's default (workqueue) threading layer must not be entered from two threads at once. The daemon
+# renders on its one worker thread, but a program that embeds the planner core may plan on several.
+# Kernels take milliseconds, so one lock costs nothing.
 _KERNEL_LOCK = threading.Lock()
 
 
-def render_chunk(
-    means: Tensor,
-    opacities: Tensor,
-    scale: float,
-    w2c: Tensor,
-    intrinsics: Intrinsics,
-    blocks: GaussianBlocks,
-    settings: RenderSettings,
-    *,
-    novelty: Optional[Tensor],
-    pixel_weight: Optional[Callable[[Tensor], Tensor]],
-) -> tuple[RenderOutput, dict]:
-    """Render the b views of ``w2c`` [b, 4, 4]; view indices in the output are local to the chunk.
-    Returns the output and counters (pairs, candidates, generated, blended)."""
+def render_chunk(call: RenderCall, w2c: Tensor) -> tuple[RenderOutput, dict]:
+    """Render the b views of ``w2c``; view indices in the output are local to the chunk.
+    Returns the output and counters (pairs, candidates, generated, blended).
+
+    Args:
+        call: the inputs every chunk of the render call shares; its Gaussians on the CPU.
+        w2c: [b, 4, 4] float32 world-to-camera poses of the chunk's views.
+    """
     if not AVAILABLE:
         raise RuntimeError("method='compiled' needs numba (pip install numba); use method='front_to_back'")
-    if means.device.type != "cpu":
+    if call.gaussians.means.device.type != "cpu":
         raise ValueError("method='compiled' runs on the CPU only; use method='front_to_back' on CUDA")
-    splats = _project(means, opacities, scale, w2c, intrinsics, blocks, settings)
-    T, depth, groups = _composite(splats, intrinsics, settings.t_stop)
-    out = _resolve(splats, T, depth, groups, means.shape[0], novelty, pixel_weight)
+    splats = _project(call, w2c)
+    T, depth, groups = _composite(splats, call.intrinsics, call.settings.t_stop)
+    out = _resolve(splats, T, depth, groups, call)
     blended = int(sum(int(g[3].sum()) for g in groups))
     counters = dict(pairs=int(splats.count.sum()), candidates=int(splats.candidates.sum()),
                     generated=int(splats.area.sum()), kept=blended, blended=blended, rounds=len(groups))
@@ -99,10 +93,11 @@ class _Splats:
     candidates: np.ndarray
 
 
-def _project(means, opacities, scale, w2c, intrinsics, blocks, settings) -> _Splats:
+def _project(call: RenderCall, w2c: Tensor) -> _Splats:
     """Kernel 1 over the blocks that :func:`visible_blocks` keeps."""
+    intrinsics, settings, gaussians, blocks = call.intrinsics, call.settings, call.gaussians, call.gaussians.blocks
     B, H, W = w2c.shape[0], intrinsics.height, intrinsics.width
-    keep = visible_blocks(scale, w2c, intrinsics, blocks, settings).numpy()
+    keep = visible_blocks(call, w2c).numpy()
     block_count = blocks.count.numpy()
     candidates = keep.astype(np.int64) @ block_count  # [B] pairs reaching the exact projection
     soff = _offsets(candidates)
@@ -114,9 +109,9 @@ def _project(means, opacities, scale, w2c, intrinsics, blocks, settings) -> _Spl
     with _KERNEL_LOCK:
         # Means and opacities in block order, so a block's Gaussians are contiguous in memory.
         _project_views(w2c.to(torch.float64).numpy(), keep, blocks.start.numpy(), block_count, blocks.order.numpy(),
-                       means.index_select(0, blocks.order).to(torch.float64).numpy(),
-                       torch.log(opacities.index_select(0, blocks.order)).to(torch.float64).numpy(),
-                       scale, camera, clamp, H, W, settings.near, settings.max_range, settings.dilation, soff,
+                       gaussians.means.index_select(0, blocks.order).to(torch.float64).numpy(),
+                       torch.log(gaussians.opacities.index_select(0, blocks.order)).to(torch.float64).numpy(),
+                       gaussians.scale, camera, clamp, H, W, settings.near, settings.max_range, settings.dilation, soff,
                        splats.gaussian, splats.z, splats.f, splats.box, splats.count, splats.area)
     return splats
 
@@ -152,8 +147,9 @@ def _composite(splats: _Splats, intrinsics: Intrinsics, t_stop: float) -> tuple[
     return T, depth, groups
 
 
-def _resolve(splats: _Splats, T, depth, groups, n_gaussians, novelty, pixel_weight) -> RenderOutput:
-    """Kernel 3 after ``pixel_weight`` (torch) has weighted the depth images."""
+def _resolve(splats: _Splats, T, depth, groups, call: RenderCall) -> RenderOutput:
+    """Kernel 3 after ``call.pixel_weight`` (torch) has weighted the depth images."""
+    n_gaussians, novelty, pixel_weight = call.gaussians.means.shape[0], call.novelty, call.pixel_weight
     B, H, W = depth.shape
     P = splats.gaussian.shape[0]
     soff = splats.offset

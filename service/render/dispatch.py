@@ -9,13 +9,13 @@ from torch import Tensor
 
 from magician.schemas import Intrinsics
 
-from .project import GaussianBlocks, gaussian_blocks
-from .settings import _INDEX_BITS, PAD, RenderOutput, RenderSettings
+from .project import GaussianBlocks, PixelWeight, PreparedGaussians, RenderCall
+from .settings import PAD, RenderOutput, RenderSettings
 from .tensor import render_chunk as render_chunk_tensors
 
-ChunkRenderer = Callable[..., tuple[RenderOutput, dict]]
-"""``render_chunk(means, opacities, scale, w2c, intrinsics, blocks, settings, *, novelty, pixel_weight)``
--> (output of the chunk's views, counters): :func:`magician.service.render.tensor.render_chunk` and
+ChunkRenderer = Callable[[RenderCall, Tensor], tuple[RenderOutput, dict]]
+"""``render_chunk(call, w2c)`` -> (output of the views of ``w2c`` [b, 4, 4], view indices local to
+them; counters): :func:`magician.service.render.tensor.render_chunk` and
 :func:`magician.service.render.compiled.render_chunk`."""
 
 
@@ -28,7 +28,7 @@ def render_batch(
     settings: RenderSettings = RenderSettings(),
     *,
     novelty: Optional[Tensor] = None,
-    pixel_weight: Optional[Callable[[Tensor], Tensor]] = None,
+    pixel_weight: Optional[PixelWeight] = None,
     blocks: Optional[GaussianBlocks] = None,
 ) -> RenderOutput:
     """Render B views of N isotropic Gaussians (semantics in the package docstring).
@@ -56,43 +56,44 @@ def render_batch(
                         pixel_weight=pixel_weight, blocks=blocks)
 
 
-def render_views(
-    render_chunk: ChunkRenderer,
-    means: Tensor,
-    opacities: Tensor,
-    scale: float,
-    c2w: Tensor,
-    intrinsics: Intrinsics,
-    settings: RenderSettings,
-    *,
-    novelty: Optional[Tensor] = None,
-    pixel_weight: Optional[Callable[[Tensor], Tensor]] = None,
-    blocks: Optional[GaussianBlocks] = None,
-) -> RenderOutput:
+def render_views(render_chunk: ChunkRenderer, means: Tensor, opacities: Tensor, scale: float, c2w: Tensor,
+                 intrinsics: Intrinsics, settings: RenderSettings = RenderSettings(), *,
+                 novelty: Optional[Tensor] = None, pixel_weight: Optional[PixelWeight] = None,
+                 blocks: Optional[GaussianBlocks] = None) -> RenderOutput:
     """:func:`render_batch` with the given compositor of a chunk of views (``settings.method`` is not
-    read); the benchmark's tile compositor plugs in here."""
-    device = means.device
-    means = means.to(torch.float32).reshape(-1, 3)
-    n_gaussians = means.shape[0]
-    if n_gaussians >= 1 << _INDEX_BITS:
-        raise ValueError(f"at most {(1 << _INDEX_BITS) - 1} Gaussians per call, got {n_gaussians}")
-    opacities = opacities.to(device=device, dtype=torch.float32).reshape(n_gaussians)
+    read); the benchmark's tile compositor plugs in here.
+
+    Args:
+        render_chunk: renders one chunk of views (:data:`ChunkRenderer`).
+        means, opacities, scale, c2w, intrinsics, settings, novelty, pixel_weight, blocks: as for
+            :func:`render_batch`.
+    """
+    gaussians = PreparedGaussians.prepare(means, opacities, scale, blocks)
+    device = gaussians.means.device
     if novelty is not None:
-        novelty = novelty.to(device=device, dtype=torch.float32).reshape(n_gaussians)
+        novelty = novelty.to(device=device, dtype=torch.float32).reshape(gaussians.means.shape[0])
     c2w = c2w.to(device=device).reshape(-1, 4, 4)
     # Invert in float64 so near-the-camera Gaussians do not inherit float32 inversion error.
     w2c = torch.linalg.inv(c2w.to(torch.float64)).to(torch.float32)
-    if blocks is None:
-        blocks = gaussian_blocks(means, opacities, scale)
-    H, W = intrinsics.height, intrinsics.width
+    return render_chunks(render_chunk, RenderCall(gaussians, intrinsics, settings, novelty, pixel_weight), w2c)
 
+
+def render_chunks(render_chunk: ChunkRenderer, call: RenderCall, w2c: Tensor) -> RenderOutput:
+    """Render the views of ``w2c`` a chunk of at most ``call.settings.view_chunk`` at a time and join them.
+
+    Args:
+        render_chunk: renders one chunk of views (:data:`ChunkRenderer`).
+        call: the inputs every chunk shares.
+        w2c: [B, 4, 4] float32 world-to-camera poses, on the Gaussians' device.
+    """
+    device = call.gaussians.means.device
+    H, W = call.intrinsics.height, call.intrinsics.width
     # Canvas pixel indices are int32: keep a chunk's padded canvas below 2^31 pixels.
-    view_chunk = max(1, min(settings.view_chunk, (2**31 - 1) // ((H + PAD) * (W + PAD))))
+    view_chunk = max(1, min(call.settings.view_chunk, (2**31 - 1) // ((H + PAD) * (W + PAD))))
     parts: list[RenderOutput] = []
     meta: dict = {}
     for first in range(0, w2c.shape[0], view_chunk):
-        part, counters = render_chunk(means, opacities, scale, w2c[first:first + view_chunk], intrinsics, blocks,
-                                      settings, novelty=novelty, pixel_weight=pixel_weight)
+        part, counters = render_chunk(call, w2c[first:first + view_chunk])
         part.contrib_view += first
         part.seen_view += first
         parts.append(part)
@@ -101,12 +102,12 @@ def render_views(
     if not parts:  # B = 0
         empty_i = torch.zeros(0, dtype=torch.int64, device=device)
         empty_img = torch.zeros(0, H, W, device=device)
-        return RenderOutput(empty_img, empty_img.clone(), None if novelty is None else empty_img.clone(),
+        return RenderOutput(empty_img, empty_img.clone(), None if call.novelty is None else empty_img.clone(),
                             empty_i, empty_i.clone(), torch.zeros(0, device=device), empty_i.clone(),
                             empty_i.clone(), meta)
     cat = lambda name: torch.cat([getattr(p, name) for p in parts])  # noqa: E731
     return RenderOutput(
-        depth=cat("depth"), alpha=cat("alpha"), novelty=None if novelty is None else cat("novelty"),
+        depth=cat("depth"), alpha=cat("alpha"), novelty=None if call.novelty is None else cat("novelty"),
         contrib_view=cat("contrib_view"), contrib_gaussian=cat("contrib_gaussian"),
         contrib_value=cat("contrib_value"), seen_view=cat("seen_view"), seen_gaussian=cat("seen_gaussian"),
         meta=meta,

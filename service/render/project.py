@@ -1,10 +1,11 @@
-"""Culling blocks of Gaussians (shared by both compositors) and their projection into views as sorted splats."""
+"""Culling blocks of Gaussians (shared by both compositors), the inputs every chunk of views of one
+render call shares (:class:`RenderCall`), and the projection of the Gaussians into views as sorted splats."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import Callable, Optional
 
 import torch
 from torch import Tensor
@@ -62,6 +63,62 @@ def build_blocks(means: Tensor, opacities: Tensor, cell: float) -> GaussianBlock
     return GaussianBlocks(order, start, count, (lo + hi) / 2, torch.linalg.norm(hi - lo, dim=1) / 2, max_cutoff)
 
 
+PixelWeight = Callable[[Tensor], Tensor]
+"""``W = pixel_weight(depth)``: [b, H, W] median depth -> [b, H, W] pixel weight."""
+
+
+@dataclass(frozen=True)
+class PreparedGaussians:
+    """The N Gaussians of one render call as the compositors read them.
+
+    means: [N, 3] float32 world centres, metres. opacities: [N] float32 in (0, 1].
+    scale: the shared isotropic world std, metres. blocks: their culling blocks (:func:`gaussian_blocks`).
+    """
+
+    means: Tensor
+    opacities: Tensor
+    scale: float
+    blocks: GaussianBlocks
+
+    @classmethod
+    def prepare(cls, means: Tensor, opacities: Tensor, scale: float,
+                blocks: Optional[GaussianBlocks] = None) -> "PreparedGaussians":
+        """The Gaussians as float32 on ``means.device``, their count checked, their blocks built unless given.
+
+        Args:
+            means: [N, 3] (or [..., 3]) world centres, metres; any float dtype.
+            opacities: [N] in (0, 1], on any device.
+            scale: the shared isotropic world std, metres.
+            blocks: :func:`gaussian_blocks` of these Gaussians, or None to build them.
+        """
+        means = means.to(torch.float32).reshape(-1, 3)
+        n_gaussians = means.shape[0]
+        if n_gaussians >= 1 << _INDEX_BITS:  # the sort keys hold the Gaussian index in _INDEX_BITS
+            raise ValueError(f"at most {(1 << _INDEX_BITS) - 1} Gaussians per call, got {n_gaussians}")
+        opacities = opacities.to(device=means.device, dtype=torch.float32).reshape(n_gaussians)
+        if blocks is None:
+            blocks = gaussian_blocks(means, opacities, scale)
+        return cls(means, opacities, scale, blocks)
+
+
+@dataclass(frozen=True)
+class RenderCall:
+    """What every chunk of views of one :func:`magician.service.render.render_batch` call shares; a
+    chunk adds only its poses. Built once per call, so the compositors and the projection take it
+    whole instead of the same list of loose arguments.
+
+    gaussians: the prepared Gaussians. intrinsics: pinhole camera of every view.
+    settings: :class:`RenderSettings`. novelty: [N] float32 per-Gaussian novelty, or None.
+    pixel_weight: the pixel weight of the contributions, or None for ``depth > 0``.
+    """
+
+    gaussians: PreparedGaussians
+    intrinsics: Intrinsics
+    settings: RenderSettings
+    novelty: Optional[Tensor]
+    pixel_weight: Optional[PixelWeight]
+
+
 @dataclass
 class Splats:
     """The P (view, Gaussian) pairs that survive culling, sorted by (view, z, Gaussian index).
@@ -97,9 +154,14 @@ def jacobian_clamp(intrinsics: Intrinsics, fov_clamp: Optional[float]) -> tuple[
             -((fov_clamp - 1) / 2 * H + cy) / fy, ((fov_clamp + 1) / 2 * H - cy) / fy)
 
 
-def visible_blocks(scale: float, w2c: Tensor, intrinsics: Intrinsics, blocks: GaussianBlocks,
-                   settings: RenderSettings) -> Tensor:
-    """[B, K] bool: block k may hold a Gaussian whose footprint reaches view b (conservative)."""
+def visible_blocks(call: RenderCall, w2c: Tensor) -> Tensor:
+    """[B, K] bool: block k of ``call``'s Gaussians may hold one whose footprint reaches view b (conservative).
+
+    Args:
+        call: the Gaussians, camera and settings of the render call.
+        w2c: [B, 4, 4] float32 world-to-camera poses of the views.
+    """
+    settings, intrinsics, scale, blocks = call.settings, call.intrinsics, call.gaussians.scale, call.gaussians.blocks
     near, max_range, dilation, fov_clamp = settings.near, settings.max_range, settings.dilation, settings.fov_clamp
     fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
     W, H = intrinsics.width, intrinsics.height
@@ -124,23 +186,23 @@ def visible_blocks(scale: float, w2c: Tensor, intrinsics: Intrinsics, blocks: Ga
     return keep
 
 
-def project_gaussians(
-    means: Tensor,
-    opacities: Tensor,
-    scale: float,
-    w2c: Tensor,
-    intrinsics: Intrinsics,
-    blocks: GaussianBlocks,
-    settings: RenderSettings,
-) -> Splats:
-    """Project N Gaussians ([N, 3] ``means``, [N] ``opacities``) into B views (``w2c`` [B, 4, 4])."""
+def project_gaussians(call: RenderCall, w2c: Tensor) -> Splats:
+    """Project the N Gaussians of ``call`` into B views.
+
+    Args:
+        call: the Gaussians, camera and settings of the render call.
+        w2c: [B, 4, 4] float32 world-to-camera poses of the views.
+    """
+    settings, intrinsics = call.settings, call.intrinsics
+    gaussians = call.gaussians
+    means, opacities, scale, blocks = gaussians.means, gaussians.opacities, gaussians.scale, gaussians.blocks
     near, max_range, dilation, fov_clamp = settings.near, settings.max_range, settings.dilation, settings.fov_clamp
     device = means.device
     B = w2c.shape[0]
     fx, fy, cx, cy = intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy
     W, H = intrinsics.width, intrinsics.height
 
-    keep = visible_blocks(scale, w2c, intrinsics, blocks, settings)
+    keep = visible_blocks(call, w2c)
     pair_view, pair_block = keep.nonzero(as_tuple=True)
     counts = blocks.count.index_select(0, pair_block)
     rep = torch.repeat_interleave(counts)

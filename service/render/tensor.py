@@ -36,32 +36,29 @@ from typing import Callable, Optional
 import torch
 from torch import Tensor
 
-from magician.schemas import Intrinsics
-
-from .project import GaussianBlocks, Splats, project_gaussians
+from .project import RenderCall, Splats, project_gaussians
 from .settings import ALPHA_MAX, LOG_ALPHA_MIN, LOG_T_MEDIAN, PAD, PATCH_SIDES, RenderOutput, RenderSettings
 
 
-def render_chunk(
-    means: Tensor,
-    opacities: Tensor,
-    scale: float,
-    w2c: Tensor,
-    intrinsics: Intrinsics,
-    blocks: GaussianBlocks,
-    settings: RenderSettings,
-    *,
-    novelty: Optional[Tensor],
-    pixel_weight: Optional[Callable[[Tensor], Tensor]],
-    compositor: Optional[Callable[..., tuple["Canvas", "Fragments", dict]]] = None,
-) -> tuple[RenderOutput, dict]:
-    """Render the b views of ``w2c`` [b, 4, 4]: project, composite, resolve; view indices in the output
-    are local to the chunk. ``compositor(splats, b, H, W, settings)`` replaces
-    :func:`composite_front_to_back` (the benchmark's tiles). Returns the output and counters."""
-    H, W = intrinsics.height, intrinsics.width
-    splats = project_gaussians(means, opacities, scale, w2c, intrinsics, blocks, settings)
-    canvas, fragments, counters = (compositor or composite_front_to_back)(splats, w2c.shape[0], H, W, settings)
-    part = resolve_outputs(splats, canvas, fragments, means.shape[0], H, W, novelty, pixel_weight)
+Compositor = Callable[[Splats, int, int, int, RenderSettings], tuple["Canvas", "Fragments", dict]]
+"""``compositor(splats, b, H, W, settings)`` -> (final canvas, blended fragments, counters):
+:func:`composite_front_to_back` or the benchmark's tiles."""
+
+
+def render_chunk(call: RenderCall, w2c: Tensor, *,
+                 compositor: Optional[Compositor] = None) -> tuple[RenderOutput, dict]:
+    """Render the b views of ``w2c``: project, composite, resolve; view indices in the output are local
+    to the chunk. Returns the output and counters.
+
+    Args:
+        call: the inputs every chunk of the render call shares.
+        w2c: [b, 4, 4] float32 world-to-camera poses of the chunk's views.
+        compositor: replaces :func:`composite_front_to_back` (the benchmark's tiles).
+    """
+    H, W = call.intrinsics.height, call.intrinsics.width
+    splats = project_gaussians(call, w2c)
+    canvas, fragments, counters = (compositor or composite_front_to_back)(splats, w2c.shape[0], H, W, call.settings)
+    part = resolve_outputs(splats, canvas, fragments, call)
     counters.update(pairs=splats.z.numel(), candidates=splats.n_candidates, blended=fragments.pixel.numel())
     return part, counters
 
@@ -295,17 +292,17 @@ def _segment_counts(mask: Tensor, starts: Tensor, ends: Tensor, zero: Tensor) ->
     return c.index_select(0, ends) - c.index_select(0, starts)
 
 
-def resolve_outputs(
-    splats: Splats,
-    canvas: Canvas,
-    fragments: Fragments,
-    n_gaussians: int,
-    H: int,
-    W: int,
-    novelty: Optional[Tensor],
-    pixel_weight: Optional[Callable[[Tensor], Tensor]],
-) -> RenderOutput:
-    """Images [b, H, W] and sparse (view, Gaussian) outputs of one chunk of b views."""
+def resolve_outputs(splats: Splats, canvas: Canvas, fragments: Fragments, call: RenderCall) -> RenderOutput:
+    """Images [b, H, W] and sparse (view, Gaussian) outputs of one chunk of b views.
+
+    Args:
+        splats: the chunk's projected Gaussians.
+        canvas: its final compositing state.
+        fragments: its blended fragments.
+        call: the render call (the number of Gaussians, ``novelty`` and ``pixel_weight``).
+    """
+    n_gaussians, novelty, pixel_weight = call.gaussians.means.shape[0], call.novelty, call.pixel_weight
+    H, W = canvas.H, canvas.W
     device = canvas.T.device
     depth = canvas.crop(canvas.depth).contiguous()
     alpha = 1.0 - canvas.crop(canvas.T)
