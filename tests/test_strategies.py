@@ -142,7 +142,8 @@ def test_explored_once_the_gain_falls_below_the_first_plans_fraction(world):
     state = session(world, "magician", beam_width=2, horizon=2)
     observe(state, world, start_poses(world, 1))
     first = state.plan(state.spec.params)
-    assert first.status is PlanStatus.OK and state.first_plan_gain == pytest.approx(sum(first.gains))
+    discounted = sum(state.spec.params.discount**k * g for k, g in enumerate(first.gains))  # the beam's score
+    assert first.status is PlanStatus.OK and state.first_plan_gain == pytest.approx(discounted)
     state.first_plan_gain = 1e12  # as if the first plan had seen far more novel surface
     later = state.plan(state.spec.params)
     assert later.status is PlanStatus.EXPLORED and "first plan" in later.reason
