@@ -14,6 +14,7 @@ again from every neighbouring pose (castle start 1: four refusals in a row along
 from __future__ import annotations
 
 import itertools
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -23,7 +24,7 @@ class CollisionChecker:
     """Obstacle points [M, 3] (world metres), a clearance radius (metres), and segments the robot
     is known not to pass (moves it was sent but did not make), blocked both ways."""
 
-    def __init__(self, points: np.ndarray, radius: float, blocked_segments: list[tuple[np.ndarray, np.ndarray]] = ()):
+    def __init__(self, points: np.ndarray, radius: float, blocked_segments: Sequence[tuple[np.ndarray, np.ndarray]] = ()):
         self.radius = float(radius)
         walls = [refusal_wall(a, b, self.radius) for a, b in blocked_segments]
         self.points = np.concatenate([np.asarray(points, dtype=np.float64).reshape(-1, 3), *walls])

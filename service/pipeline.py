@@ -58,7 +58,7 @@ def collision_checker(view: SessionView, gaussians: ImaginedGaussians | None = N
     """Moves must keep the session's collision radius from the map (and the Gaussians, if given)."""
     radius = view.collision_radius
     extra = None if gaussians is None else gaussians.means
-    return CollisionChecker(obstacle_points(view, radius / 2.0, extra), radius, list(view.refused_segments))
+    return CollisionChecker(obstacle_points(view, radius / 2.0, extra), radius, view.refused_segments)
 
 
 def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, greedy: bool = False) -> PlanOutcome:
