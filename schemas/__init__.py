@@ -32,6 +32,7 @@ from .keys import (
 from .messages import (
     DEFAULT_SENSOR_INTRINSICS,
     MAX_DEPTH_PIXELS,
+    OCCUPANCY_MODELS,
     STRATEGY_NAMES,
     PROCEDURES,
     Beam,

@@ -29,6 +29,9 @@ PLANNING_SCALE = 0.125
 STRATEGY_NAMES = ("magician", "greedy", "frontier", "random")
 """The strategies every planner serves, in the order tables list them (DESIGN §7)."""
 
+OCCUPANCY_MODELS = ("geometric", "shell_fill", "learned")
+"""The occupancy models a session may choose (``PlannerOptions.occupancy``)."""
+
 DEFAULT_SENSOR_INTRINSICS = Intrinsics.from_vertical_fov(456, 256, 60.0)
 """The simulator's depth camera: 456x256 pixels, 60 degrees vertical field of view."""
 
@@ -87,6 +90,27 @@ class PlannerOptions(WireModel):
     collision_radius: Optional[float] = Field(
         default=None, gt=0.0, description="clearance of planned moves from mapped obstacles, metres; default: the proxy spacing"
     )
+    occupancy: str = Field(
+        default="geometric", description=f"occupancy model of the proxy points: one of {', '.join(OCCUPANCY_MODELS)}"
+    )
+    occupancy_weights: Optional[str] = Field(
+        default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$",
+        description="name of the weights of a 'learned' model, among those the planner ships or was given with "
+        "--occupancy-weights; default: the shipped ones. A name, never a path: a peer cannot make the daemon read files",
+    )
+
+    @field_validator("occupancy")
+    @classmethod
+    def _known_occupancy(cls, name: str) -> str:
+        if name not in OCCUPANCY_MODELS:
+            raise ValueError(f"unknown occupancy model {name!r}; expected one of {', '.join(OCCUPANCY_MODELS)}")
+        return name
+
+    @model_validator(mode="after")
+    def _weights_for_learned(self) -> "PlannerOptions":
+        if self.occupancy_weights is not None and self.occupancy != "learned":
+            raise ValueError(f"occupancy_weights applies to the 'learned' model only, not {self.occupancy!r}")
+        return self
 
 
 class SessionSpec(WireModel):
