@@ -36,6 +36,7 @@ from magician.schemas import (
     Intrinsics,
     ListSessionsReply,
     ListSessionsRequest,
+    MoveReport,
     ObserveReply,
     ObserveRequest,
     PlanRequest,
@@ -243,12 +244,15 @@ class Session:
         depth_scale: float | None = None,
         timeout: float | None = None,
         timestamp: float | None = None,
+        last_move: MoveReport | dict[str, Any] | None = None,
     ) -> ObserveReply:
         """Send one posed depth frame.
 
         ``depth``: [H, W] z-depth, float metres (other float dtypes are converted to float32) or
         uint16 with ``depth_scale`` metres per unit. ``pose``: [4, 4] camera-to-world (OpenCV axes).
-        ``intrinsics``: default the session's ``sensor_intrinsics``.
+        ``intrinsics``: default the session's ``sensor_intrinsics``. ``last_move``: whether the move
+        tried since the previous frame was made or refused (a :class:`MoveReport` or its fields);
+        a robot that knows should say so, the planner otherwise guesses from the poses.
         """
         depth = np.asarray(depth)
         if np.issubdtype(depth.dtype, np.floating) and depth.dtype != np.float32:
@@ -259,7 +263,7 @@ class Session:
         request = _request(
             ObserveRequest, "observe",
             seq=seq, depth=depth, pose=np.asarray(pose, dtype=np.float64),
-            depth_scale=depth_scale, intrinsics=intrinsics, timestamp=timestamp,
+            depth_scale=depth_scale, intrinsics=intrinsics, timestamp=timestamp, last_move=last_move,
         )
         try:
             check_depth_shape(request.depth, intrinsics or self.spec.sensor_intrinsics)
@@ -269,7 +273,7 @@ class Session:
 
     def plan(self, timeout: float | None = None, **overrides: Any) -> PlanResult:
         """Ask for a trajectory from the current pose; ``overrides``: any :class:`PlanParams` field
-        (beam_width, horizon, execute_steps, discount, explored_fraction) for this call, and
+        (beam_width, horizon, execute_steps, discount, explored_fraction, trap_steps) for this call, and
         return_beams."""
         request = _request(PlanRequest, "plan", **overrides)
         try:

@@ -44,6 +44,7 @@ from .messages import (
     HealthRequest,
     ListSessionsReply,
     ListSessionsRequest,
+    MoveReport,
     ObserveReply,
     ObserveRequest,
     PlanParams,

@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 import math
 from enum import Enum
-from typing import Any, Optional
+from typing import Annotated, Any, Literal, Optional
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
@@ -66,6 +66,13 @@ class PlanParams(WireModel):
     explored_fraction: float = Field(
         default=0.02, ge=0.0, le=1.0,
         description="status 'explored' once the best accumulated gain falls below this fraction of the first plan's",
+    )
+    trap_steps: int = Field(
+        default=8, ge=0, le=1000,
+        description="a robot that has not translated for this many frames (or that has nothing to gain over the whole "
+        "horizon although it could move) is trapped: the plan leads it to the nearest reachable pose that sees "
+        "unexplored space, at a position not visited yet if it had only turned (status 'escape'); 0 turns trap "
+        "detection off",
     )
 
     def merged(self, **overrides: Any) -> "PlanParams":
@@ -188,6 +195,43 @@ class ListSessionsReply(Reply):
 
 # ---------------------------------------------------------------- observe
 
+Point3 = Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=3, max_length=3)]
+"""A point in world metres: three finite numbers."""
+
+
+class MoveReport(WireModel):
+    """What became of the last move the robot tried, between its previous frame and this one.
+
+    The robot knows whether its safety layer let it move; the planner can only guess from the
+    poses, and pose noise makes that guess unreliable. A refusal tells the planner where an obstacle
+    it has not mapped stands, so it neither plans the move again nor boxes the robot in.
+    """
+
+    outcome: Literal["made", "refused"]
+    target: Optional[Point3] = Field(
+        default=None, description="camera centre the robot was sent to (a planned pose's translation), world metres; "
+        "default: the first move of the last plan",
+    )
+    travelled: Optional[float] = Field(
+        default=None, ge=0.0, le=1.0, allow_inf_nan=False,
+        description="refused only: fraction of the move that was clear, i.e. how far the robot went (or could have "
+        "gone) before the obstacle stopped it",
+    )
+    contact: Optional[Point3] = Field(
+        default=None, description="refused only: where the robot touched or sensed the obstacle, world metres",
+    )
+
+    @field_validator("target", "contact", mode="before")
+    @classmethod
+    def _array_to_list(cls, value: Any) -> Any:
+        return value.tolist() if isinstance(value, np.ndarray) else value
+
+    @model_validator(mode="after")
+    def _refusal_details(self) -> "MoveReport":
+        if self.outcome == "made" and (self.travelled is not None or self.contact is not None):
+            raise ValueError("travelled and contact describe a refused move; a move that was made has neither")
+        return self
+
 
 class ObserveRequest(Request):
     """One posed depth frame. ``depth`` is float32 metres of z-depth, or uint16 with ``depth_scale``
@@ -199,6 +243,10 @@ class ObserveRequest(Request):
     depth_scale: Optional[float] = Field(default=None, gt=0.0, allow_inf_nan=False)
     intrinsics: Optional[Intrinsics] = Field(default=None, description="default: the session's sensor_intrinsics")
     timestamp: Optional[float] = Field(default=None, allow_inf_nan=False)
+    last_move: Optional[MoveReport] = Field(
+        default=None, description="what became of the move tried since the previous frame; without it the planner "
+        "guesses (a frame where the last plan started means refused), until a client has sent one report",
+    )
 
     @field_validator("depth")
     @classmethod
@@ -259,6 +307,9 @@ class PlanStatus(str, Enum):
     OK = "ok"
     NO_FREE_MOVE = "no_free_move"
     EXPLORED = "explored"
+    ESCAPE = "escape"
+    """The robot was trapped (no translation for ``trap_steps`` frames, or nothing to gain within the
+    horizon): the plan leads it to the nearest reachable pose elsewhere that sees unexplored space."""
 
 
 def _optional_copy(model: type[BaseModel]) -> dict[str, Any]:

@@ -5,32 +5,92 @@ surface point or the centre of an occupied Imagined Gaussian. The test is exact 
 distance on the candidates a KD-tree returns, so it never misses a point between samples.
 
 A move the robot was sent but did not make (its safety layer refused it) is evidence of an
-obstacle the map has not seen, usually a wall the camera was not facing. It blocks that segment
-both ways and adds a *refusal wall*: obstacle points on a square perpendicular to the move at its
-target, one move length either side. Without the wall the planner would find the same unseen wall
-again from every neighbouring pose (castle start 1: four refusals in a row along one wall).
+obstacle the map has not seen. It blocks that segment both ways and adds a *refusal patch*:
+obstacle points on a small disc across the move, :data:`PATCH_RADIUS` collision radii wide, where
+the robot was stopped (see :meth:`Refusal.obstacle_centre`). The patch keeps the planner from
+driving into the same spot from another pose. It is deliberately small: an earlier square wall one
+move length wide boxed the robot in on coarse grids (14-17 m moves, two refusals, 94 steps of
+rotating in place), since it blocked the moves of every neighbouring pose as well.
 """
 
 from __future__ import annotations
 
 import itertools
-from typing import Sequence
+from dataclasses import dataclass
+from typing import Sequence, Union
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+PATCH_RADIUS = 1.5
+"""Radius of a refusal patch, in collision radii: an obstacle the robot was stopped by is larger than
+a point, but how much larger nothing says. The patch blocks the moves that pass within 2.5 radii of
+its centre: the planner keeps off that spot, and on a coarse grid (moves of 3 radii and more) the
+same move one pose to the side stays free."""
+PATCH_OFFSET = 1.5
+"""The patch stands this many collision radii beyond where the robot was stopped: the planner keeps
+one radius from an obstacle, and the extra half keeps a move sideways from the stop point free of
+rounding (it passes the patch at more than one radius)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Refusal:
+    """A move the robot was sent and did not make, and what it said of where it was stopped.
+
+    ``start``, ``target``: camera centres [3] of the move, world metres. ``travelled``: the clear
+    fraction of the move, from the robot's report; ``contact`` [3]: where it met the obstacle. A
+    robot that said neither was stopped before it left, as far as the planner knows.
+    """
+
+    start: np.ndarray
+    target: np.ndarray
+    travelled: float | None = None
+    contact: np.ndarray | None = None
+
+    @property
+    def length(self) -> float:
+        return float(np.linalg.norm(np.asarray(self.target, dtype=np.float64) - np.asarray(self.start, dtype=np.float64)))
+
+    def obstacle_centre(self, radius: float) -> np.ndarray:
+        """Where the unseen obstacle is taken to be: the contact point if the robot gave one; else
+        :data:`PATCH_OFFSET` radii beyond where it was stopped (``start + travelled * move``), never
+        beyond the target. Without a fraction the obstacle may lie anywhere along the segment; the
+        segment itself is blocked, and the patch goes where it matters for the robot's next moves,
+        just ahead of the start (the earliest place the obstacle can be)."""
+        if self.contact is not None:
+            return np.asarray(self.contact, dtype=np.float64)
+        start, target = np.asarray(self.start, dtype=np.float64), np.asarray(self.target, dtype=np.float64)
+        length = self.length
+        if length < 1e-9:
+            return start
+        along = min(length, (self.travelled or 0.0) * length + PATCH_OFFSET * radius)
+        return start + (target - start) * (along / length)
+
+
+SegmentLike = Union[Refusal, tuple[np.ndarray, np.ndarray]]
+"""A refused move: a :class:`Refusal`, or a bare (start, target) pair (nothing known of the stop)."""
+
 
 class CollisionChecker:
-    """Obstacle points [M, 3] (world metres), a clearance radius (metres), and segments the robot
-    is known not to pass (moves it was sent but did not make), blocked both ways."""
+    """Obstacle points [M, 3] (world metres), a clearance radius (metres), and the moves the robot
+    was sent but did not make: each blocks its segment both ways and, with ``patches``, adds its
+    refusal patch to the obstacle points (see the module doc)."""
 
-    def __init__(self, points: np.ndarray, radius: float, blocked_segments: Sequence[tuple[np.ndarray, np.ndarray]] = ()):
+    def __init__(self, points: np.ndarray, radius: float, blocked_segments: Sequence[SegmentLike] = (),
+                 patches: bool = True):
         self.radius = float(radius)
-        walls = [refusal_wall(a, b, self.radius) for a, b in blocked_segments]
-        self.points = np.concatenate([np.asarray(points, dtype=np.float64).reshape(-1, 3), *walls])
+        self.refusals = [r if isinstance(r, Refusal) else Refusal(*r) for r in blocked_segments]
+        self.patches = bool(patches)
+        extra = [refusal_patch(r, self.radius) for r in self.refusals] if patches else []
+        self.n_patch_points = int(sum(len(e) for e in extra))
+        self.points = np.concatenate([np.asarray(points, dtype=np.float64).reshape(-1, 3), *extra])
         self.tree = cKDTree(self.points) if len(self.points) else None
-        self.blocked = {_segment_key(a, b) for a, b in blocked_segments}
-        self.blocked |= {_segment_key(b, a) for a, b in blocked_segments}
+        self.blocked = {_segment_key(r.start, r.target) for r in self.refusals}
+        self.blocked |= {_segment_key(r.target, r.start) for r in self.refusals}
+
+    def is_refused(self, start: np.ndarray, end: np.ndarray) -> bool:
+        """Whether ``start -> end`` is a refused move (either way)."""
+        return _segment_key(start, end) in self.blocked
 
     def segments_free(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         """bool [K]: whether each segment start -> end keeps ``radius`` from every obstacle.
@@ -66,11 +126,10 @@ class CollisionChecker:
         return free
 
 
-def refusal_wall(start: np.ndarray, target: np.ndarray, radius: float) -> np.ndarray:
-    """[K, 3] points every ``radius / 2`` metres (so no segment slips between them) on the square of
-    half-width ``|target - start|`` through ``target``, perpendicular to the move."""
-    start, target = np.asarray(start, dtype=np.float64), np.asarray(target, dtype=np.float64)
-    move = target - start
+def refusal_patch(refusal: Refusal, radius: float) -> np.ndarray:
+    """[K, 3] points every ``radius / 2`` metres (so no segment slips between them) on the disc of
+    radius ``PATCH_RADIUS * radius`` through :meth:`Refusal.obstacle_centre`, across the move."""
+    move = np.asarray(refusal.target, dtype=np.float64) - np.asarray(refusal.start, dtype=np.float64)
     length = float(np.linalg.norm(move))
     if length < 1e-9:
         return np.zeros((0, 3))
@@ -79,9 +138,11 @@ def refusal_wall(start: np.ndarray, target: np.ndarray, radius: float) -> np.nda
     u = np.cross(axis, helper)
     u /= np.linalg.norm(u)
     v = np.cross(axis, u)
-    steps = np.linspace(-length, length, int(np.ceil(2 * length / (radius / 2.0))) + 1)
-    a, b = np.meshgrid(steps, steps, indexing="ij")
-    return target + a.reshape(-1, 1) * u + b.reshape(-1, 1) * v
+    half = PATCH_RADIUS * radius
+    steps = np.linspace(-half, half, int(np.ceil(2 * half / (radius / 2.0))) + 1)
+    a, b = (g.reshape(-1, 1) for g in np.meshgrid(steps, steps, indexing="ij"))
+    disc = (a**2 + b**2 <= (half + 1e-9) ** 2).ravel()
+    return (refusal.obstacle_centre(radius) + a * u + b * v)[disc]
 
 
 def _segment_key(a: np.ndarray, b: np.ndarray) -> tuple:

@@ -77,11 +77,13 @@ def count_in_view(points: np.ndarray, poses: np.ndarray, intrinsics: Intrinsics,
 
 
 def _bfs_plan(space: RobotSpace, root: Any, frontier: np.ndarray, checker: CollisionChecker, intrinsics: Intrinsics,
-              reach: float, visited: set, min_count: int) -> tuple[list, list[str]] | None | tuple[()]:
+              reach: float, visited: set, min_count: int,
+              avoid_positions: frozenset = frozenset()) -> tuple[list, list[str]] | None | tuple[()]:
     """Breadth-first over action-space states (every move costs one step, rotations included) to
     the nearest unvisited state that sees at least ``min_count`` frontier points; of the states at
     that depth, the one that sees the most (ties: BFS order, which follows the move order). If no
     reachable state sees that many, the nearest of those that see the most (at least one).
+    ``avoid_positions``: ``space.position_key`` of positions where no state is a goal.
 
     Returns (states, actions) from ``root``; None if the robot can move but no unvisited state in
     reach sees any frontier point; ``()`` if it cannot move at all."""
@@ -113,7 +115,7 @@ def _bfs_plan(space: RobotSpace, root: Any, frontier: np.ndarray, checker: Colli
                 moved |= edge[0] != edge[1]
         if not layer:
             break
-        fresh = np.array([k not in visited for k in keys])
+        fresh = np.array([k not in visited and space.position_key(s) not in avoid_positions for k, s in zip(keys, layer)])
         if not fresh.any():
             continue
         counts = np.zeros(len(layer), dtype=np.int64)
@@ -142,20 +144,23 @@ def _path(parents: dict, key: Hashable) -> tuple[list, list[str]]:
 
 
 def frontier_path(space: RobotSpace, root: Any, proxies: ProxyPoints, checker: CollisionChecker, intrinsics: Intrinsics,
-                  reach: float, visited: set | None = None,
-                  robot_positions: np.ndarray | None = None) -> tuple[str, list, list[str], int]:
+                  reach: float, visited: set | None = None, robot_positions: np.ndarray | None = None,
+                  avoid_positions: frozenset = frozenset()) -> tuple[str, list, list[str], int]:
     """(status, states, actions, n_frontier): status is "ok", "explored" (no frontier left, or no
     unvisited pose that sees one is reachable) or "no_free_move" (the robot cannot move at all).
 
     ``visited``: ``space.state_key`` of every pose the robot has been at
     (the root counts as visited whether listed or not); none of them is a goal.
-    ``robot_positions``: [K, 3] camera centres so far (known free, see :func:`frontier_points`)."""
+    ``robot_positions``: [K, 3] camera centres so far (known free, see :func:`frontier_points`).
+    ``avoid_positions``: ``space.position_key`` of positions where no pose is a goal (an escape
+    from a robot that only turns goes to a position it has never been at: back and forth between
+    two known ones is no escape)."""
     visited = set(visited or ()) | {space.state_key(root)}
     frontier = frontier_points(proxies, robot_positions)
     if len(frontier) == 0:
         return "explored", [], [], 0
     min_count = max(1, math.ceil(MIN_FRONTIER_FRACTION * len(frontier)))
-    found = _bfs_plan(space, tuple(root), frontier, checker, intrinsics, reach, visited, min_count)
+    found = _bfs_plan(space, tuple(root), frontier, checker, intrinsics, reach, visited, min_count, avoid_positions)
     if found is None:  # the robot can move, but no pose in reach is worth going to
         return "explored", [], [], len(frontier)
     if not found or not found[1]:

@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from magician.schemas import (
     ErrorCode,
+    MoveReport,
     ObserveReply,
     ObserveRequest,
     PlanParams,
@@ -25,8 +27,9 @@ from magician.schemas import (
     depth_to_points,
 )
 
+from .collision import Refusal
 from .errors import ServiceError
-from .occupancy import GeometricOccupancy, OccupancyModel
+from .occupancy import GeometricOccupancy, ObservedFrame, OccupancyModel
 from .proxies import ProxyPoints, proxy_count
 from .session_view import PlanUpdate, SessionView, Strategy
 from .surface_map import SurfaceMap
@@ -39,12 +42,21 @@ MAX_REMEMBERED_SEQS = 65_536
 old would be integrated again; clients retry within seconds, so this never happens in practice."""
 
 
+@dataclass(frozen=True)
+class _MoveNews:
+    """What one frame says of the move tried since the previous frame."""
+
+    refusal: Refusal | None
+    translated: bool
+
+
 class SessionState:
     """Surface map, camera history, counters and the seeded random generator of one session.
 
     ``strategy`` plans for it (the dispatcher looks it up by ``spec.strategy``)."""
 
-    def __init__(self, session_id: str, spec: SessionSpec, device: torch.device, strategy: Strategy):
+    def __init__(self, session_id: str, spec: SessionSpec, device: torch.device, strategy: Strategy,
+                 occupancy: OccupancyModel | None = None):
         voxel_size = spec.voxel_size
         max_cells = float(np.max(spec.bounds.extent)) / voxel_size
         if max_cells >= 2**20:
@@ -63,7 +75,7 @@ class SessionState:
         )
         # The proxies are seeded like everything else: the same seed gives the same lattice jitter.
         self.proxies = ProxyPoints.create(spec.bounds, proxy_count(spec.planner.proxy_density), spec.seed, device)
-        self.occupancy: OccupancyModel = GeometricOccupancy()
+        self.occupancy: OccupancyModel = occupancy or GeometricOccupancy()
         self.reset()
 
     @property
@@ -75,9 +87,12 @@ class SessionState:
         """Forget every frame and plan; the random generator restarts from ``spec.seed``."""
         self.map.clear()
         self.proxies.reset()
+        self.occupancy.reset()
         self.first_plan_gain: float | None = None  # reference of the 'explored' status
-        self.refused_segments: list[tuple[np.ndarray, np.ndarray]] = []  # moves the robot did not make
+        self.refused_segments: list[Refusal] = []  # moves the robot did not make
         self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (start, first target) positions
+        self.frames_since_translation = 0  # trap detection: frames since the camera last translated
+        self.reports_move = False  # the client has said what became of a move: no more guessing
         self.camera_poses: list[np.ndarray] = []  # [4, 4] float64 camera-to-world, one per frame
         self.last_seq: int | None = None
         self._recent_seqs: set[int] = set()
@@ -110,15 +125,17 @@ class SessionState:
             raise ServiceError(ErrorCode.INVALID_ARGUMENT, f"depth: {exc} (from {source})") from None
         points = depth_to_points(depth, intrinsics, request.pose, max_range=self.spec.sensor_range)
         inside = points[self.spec.bounds.contains(points)]
-        self._learn_refused_move(request.pose)
+        move = self._learn_refused_move(request.pose, request.last_move)
         # Commit: proxies.integrate and map.add are each all-or-nothing, the rest cannot fail.
         inside_t = torch.from_numpy(inside).to(self.device)
-        self.proxies.integrate(depth, intrinsics, request.pose, self.spec.sensor_range, points_world=inside_t)
-        self.proxies.sweep(*self._body_path(request.pose), self.collision_radius)
+        update = self.proxies.integrate(depth, intrinsics, request.pose, self.spec.sensor_range, points_world=inside_t)
+        swept = self.proxies.sweep(*self._body_path(request.pose), self.collision_radius)
+        self.occupancy.observe(self.proxies, ObservedFrame(update, swept, np.asarray(request.pose, dtype=np.float64)))
         n_added = self.map.add(inside_t)
         self.camera_poses.append(np.array(request.pose, dtype=np.float64))
         self.last_seq = request.seq
         self._remember_seq(request.seq)
+        self._commit_move(move, reported=request.last_move is not None)
         return self._observe_reply(request.seq, integrated=True, n_valid=int(points.shape[0]), n_added=n_added)
 
     def _body_path(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -162,6 +179,7 @@ class SessionState:
             first_plan_gain=self.first_plan_gain,
             n_plans=self.n_plans,
             rng_state=self.rng.bit_generator.state,
+            frames_since_translation=self.frames_since_translation,
         )
 
     def plan(self, params: PlanParams, return_beams: bool = False) -> PlanResult:
@@ -185,19 +203,52 @@ class SessionState:
         self._last_plan = update.sent
         self.n_plans += 1
 
-    def _learn_refused_move(self, pose: np.ndarray) -> None:
-        """A new frame taken where the last plan started, although that plan's first move was a
-        translation, means the robot's safety layer refused the move (or the robot chose not to
-        go): do not plan it again. Without this a deterministic planner replans the same refused
-        move forever, since the map holds nothing that blocks it (the obstacle is still unseen).
-        Only a frame counts as news: plan() retried without one changes nothing."""
-        if self._last_plan is None:
-            return
-        start, target = self._last_plan
-        here = pose[:3, 3]
-        length = np.linalg.norm(target - start)
-        if length > 1e-6 and np.linalg.norm(here - start) < 0.25 * length:  # pose noise is not a move
-            self.refused_segments.append((start, target))
+    def _learn_refused_move(self, pose: np.ndarray, report: MoveReport | None) -> _MoveNews:
+        """What the new frame says of the move tried since the previous one (computed, not applied:
+        :meth:`_commit_move` applies it once the frame is integrated).
+
+        A client's report is believed: "refused" records the move (the one it names, else the last
+        plan's first move) with the stop it describes; "made" never records one, whatever the poses
+        say, so pose noise is not taken for a refusal. A client that has never reported gets the old
+        guess: a new frame taken where the last plan started, although that plan's first move was a
+        translation, means the safety layer refused it (or the robot chose not to go). Without this a
+        deterministic planner replans the same refused move forever, since the map holds nothing
+        that blocks it (the obstacle is still unseen). Only a frame counts as news: plan() retried
+        without one changes nothing. The refused segment starts at the grid pose the robot plans
+        from, so that the plans that follow see it blocked even when the pose it reports is noisy.
+        """
+        here = np.asarray(pose, dtype=np.float64)[:3, 3]
+        if self.current_pose is None:
+            return _MoveNews(None, translated=False)
+        space = self.spec.action_space
+        before = self.current_pose[:3, 3]
+        start = space.camera_centre(space.snap(self.current_pose))
+        moved_far = bool(np.linalg.norm(here - before) >= 0.25 * space.max_move_length)  # pose noise is not a move
+        target = self._last_plan[1] if self._last_plan is not None else None
+        if report is None and (self.reports_move or self._last_plan is None):
+            return _MoveNews(None, translated=moved_far)
+        if report is None:  # the guess, for clients that never report
+            sent_start, target = self._last_plan
+            length = np.linalg.norm(target - sent_start)
+            refused = length > 1e-6 and np.linalg.norm(here - sent_start) < 0.25 * length
+            return _MoveNews(Refusal(start, target) if refused else None, translated=moved_far)
+        if report.target is not None:
+            target = np.asarray(report.target, dtype=np.float64)
+        if report.outcome == "made":
+            translated = moved_far if target is None else bool(np.linalg.norm(target - start) > 1e-6)
+            return _MoveNews(None, translated=translated)
+        # Refused: not a translation, however far the (noisy) pose seems to have gone.
+        if target is None or np.linalg.norm(target - start) <= 1e-6:
+            return _MoveNews(None, translated=False)  # a refused turn in place, or a move the planner cannot place
+        contact = None if report.contact is None else np.asarray(report.contact, dtype=np.float64)
+        return _MoveNews(Refusal(start, target, report.travelled, contact), translated=False)
+
+    def _commit_move(self, move: _MoveNews, reported: bool) -> None:
+        """Apply what :meth:`_learn_refused_move` found; the last plan's move is consumed."""
+        if move.refusal is not None:
+            self.refused_segments.append(move.refusal)
+        self.frames_since_translation = 0 if move.translated or self.n_frames <= 1 else self.frames_since_translation + 1
+        self.reports_move |= reported
         self._last_plan = None
 
     def map_points(self, max_points: int) -> np.ndarray:

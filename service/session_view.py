@@ -17,6 +17,7 @@ import numpy as np
 from magician.schemas import PlanParams, PlanResult, SessionSpec
 
 if TYPE_CHECKING:
+    from .collision import Refusal
     from .occupancy import OccupancyModel
     from .proxies import ProxyPoints
     from .surface_map import SurfaceMap
@@ -36,14 +37,17 @@ class SessionView:
     map: "SurfaceMap"
     proxies: "ProxyPoints"
     occupancy: "OccupancyModel"
-    refused_segments: tuple[Segment, ...]
-    """Moves the robot was sent and did not make."""
+    refused_segments: tuple["Refusal", ...]
+    """Moves the robot was sent and did not make, with what it said of where it was stopped."""
     collision_radius: float
     first_plan_gain: float | None
     """Best accumulated gain of the first plan that found any: the reference of 'explored'."""
     n_plans: int
     rng_state: dict[str, Any]
     """State of the session's bit generator; :meth:`rng` gives a generator to draw from."""
+    frames_since_translation: int = 0
+    """Frames integrated since the robot last translated (0: the last frame came after a
+    translation, or is the first): what trap detection counts."""
 
     @property
     def current_pose(self) -> np.ndarray:

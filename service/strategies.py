@@ -17,7 +17,7 @@ from magician.schemas import Beam, PlanParams, PlanStats, PlanStatus
 
 from .frontier import frontier_path, frontier_reach
 from .gaussians import build_gaussians
-from .pipeline import collision_checker, plan_beam_search
+from .pipeline import collision_checker, plan_beam_search, root_exits
 from .plan_reply import plan_outcome, visited_keys
 from .session_view import PlanOutcome, SessionView, Strategy
 
@@ -59,6 +59,11 @@ def plan_random(view: SessionView, params: PlanParams, return_beams: bool = Fals
             rng_state=rng.bit_generator.state,
         )
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
+    exits = root_exits(view, checker)
+    if exits.n_moves and not exits.n_free:  # turning in place is all it can do: say so
+        return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE, beams=beams,
+                            reason=exits.blocked_reason(view.collision_radius, rotations=True),
+                            rng_state=rng.bit_generator.state)
     return plan_outcome(view, params, poses, actions, gains, stats, beams=beams, rng_state=rng.bit_generator.state)
 
 
@@ -76,7 +81,8 @@ def plan_frontier(view: SessionView, params: PlanParams, return_beams: bool = Fa
     """Frontier-based exploration: the moves to the nearest reachable pose that sees a frontier."""
     start = time.perf_counter()
     space = view.spec.action_space
-    gaussians = build_gaussians(view.proxies, view.occupancy.predict(view.proxies))
+    occupancy = view.occupancy.predict(view.proxies)
+    gaussians = build_gaussians(view.proxies, occupancy, drop_hidden=view.occupancy.drops_hidden)
     checker = collision_checker(view, gaussians)
     t_map = time.perf_counter()
     visited = visited_keys(space, view.camera_poses)
@@ -91,6 +97,10 @@ def plan_frontier(view: SessionView, params: PlanParams, return_beams: bool = Fa
     stats = PlanStats(time_s=elapsed, stage_times_s={"map": t_map - start, "search": elapsed - (t_map - start)},
                       n_gaussians=len(gaussians), n_candidates=n_frontier)
     gains = [0.0] * len(actions)
+    exits = root_exits(view, checker)
+    if exits.n_moves and not exits.n_free:
+        return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE,
+                            reason=exits.blocked_reason(view.collision_radius, rotations=bool(actions)))
     if status == "explored":
         reason = ("no frontier left between seen-free and unknown space" if n_frontier == 0 else
                   f"{n_frontier} frontier points left, but no reachable pose the robot has not been at sees one")

@@ -20,7 +20,7 @@ from typing import Optional
 import numpy as np
 
 from magician.client import PlannerClient
-from magician.schemas import ActionSpace, PlannerOptions, PlanParams, SessionSpec, depth_to_points
+from magician.schemas import ActionSpace, MoveReport, PlannerOptions, PlanParams, SessionSpec, depth_to_points
 
 from .metrics import CoverageTracker, auc, final_coverage
 from .novel_views import NovelViews
@@ -44,6 +44,8 @@ class EpisodeConfig:
     observe_timeout: float = 30.0
     planning_scale: Optional[float] = None  # planning resolution relative to the sensor's (default 1/8)
     proxy_density: Optional[float] = None  # proxy points relative to the planner's default
+    occupancy: Optional[str] = None  # the planner's occupancy model (default: its own, 'geometric')
+    discount: Optional[float] = None  # gamma of the accumulated gain (default: the planner's)
     pose_noise_m: float = 0.0  # sigma of the translation noise on the poses the planner receives, metres per axis
     pose_noise_deg: float = 0.0  # sigma of the rotation noise (random axis) on those poses, degrees
 
@@ -87,6 +89,7 @@ def session_spec_for(scene: Scene, config: EpisodeConfig, sensor: DepthSensor) -
         # more moves per plan than it looks ahead is clamped to the look-ahead, not an error
         execute_steps=min(config.execute_steps or defaults.execute_steps, horizon),
         explored_fraction=config.explored_fraction,
+        discount=config.discount,
     )
     return SessionSpec(
         bounds=scene.spec.bounds,
@@ -97,7 +100,8 @@ def session_spec_for(scene: Scene, config: EpisodeConfig, sensor: DepthSensor) -
         params=params,
         seed=config.seed,
         planning_intrinsics=None if config.planning_scale is None else sensor.intrinsics.scaled(config.planning_scale),
-        planner=PlannerOptions(proxy_density=config.proxy_density or 1.0),
+        planner=PlannerOptions(proxy_density=config.proxy_density or 1.0,
+                               **({"occupancy": config.occupancy} if config.occupancy else {})),
         label=f"{scene.name} start {config.start} {config.strategy}",
     )
 
@@ -120,12 +124,13 @@ class _EpisodeLoop:
         self.observe_times: list[float] = []
         self.coverage = [self.capture()]
 
-    def capture(self) -> float:
-        """Render at the true pose, send the frame, and return the coverage after it."""
+    def capture(self, last_move: Optional[MoveReport] = None) -> float:
+        """Render at the true pose, send the frame (with what became of the move tried since the
+        previous one), and return the coverage after it."""
         sensor, pose = self.rig.sensor, self.pose
         depth = sensor.render(pose)
         t0 = time.perf_counter()
-        self.session.observe(depth, self.noise(pose), timeout=self.config.observe_timeout)
+        self.session.observe(depth, self.noise(pose), timeout=self.config.observe_timeout, last_move=last_move)
         self.observe_times.append(time.perf_counter() - t0)
         return self.tracker.update(depth_to_points(depth, sensor.intrinsics, pose, sensor.max_range))
 
@@ -148,28 +153,35 @@ class _EpisodeLoop:
             self.actions.append(f"hold:{plan.status.value}")
             bar.update(1)
             return
-        for action in plan.actions[: plan.execute_steps]:
+        for action, planned in zip(plan.actions[: plan.execute_steps], plan.poses):
             if self.done():
                 break
-            moved = self._execute(action)
+            moved = self._execute(action, planned)
             bar.update(1)
             if not moved:
                 break  # the rest of the plan started from a pose we did not reach: replan
         bar.set_postfix(coverage=f"{self.coverage[-1]:.3f}")
 
-    def _execute(self, action: str) -> bool:
-        """Try one planned move from the true pose; sense where the robot stands afterwards."""
+    def _execute(self, action: str, planned: np.ndarray) -> bool:
+        """Try one planned move from the true pose; sense where the robot stands afterwards.
+
+        ``planned``: the pose [4, 4] the plan reaches with it, in the planner's frame (noisy poses
+        included), which the report names as the move's target."""
         robot = self.rig.robot
         target = execute_action(self.space, self.pose, action)
         if target is None:
             robot.refused_moves += 1  # the action does not exist at the true pose (noise misled the plan)
         moved = target is not None and robot.try_move(self.pose, target)
+        # The robot knows what its safety layer did, and says so with the next frame: the planner
+        # need not guess a refusal from the poses (pose noise would fool that guess).
+        travelled = None if moved or target is None else robot.free_fraction(self.pose[:3, 3], target[:3, 3])
+        report = MoveReport(outcome="made" if moved else "refused", target=np.asarray(planned)[:3, 3].tolist(),
+                            travelled=travelled)
         if moved:
             self.pose = target
-        # A real robot keeps sensing where it stands; after a refusal the new frame also tells the
-        # planner that the move was refused.
+        # A real robot keeps sensing where it stands.
         self.actions.append(action if moved else f"refused:{action}")
-        self.coverage.append(self.capture())
+        self.coverage.append(self.capture(report))
         self.poses.append(self.pose)
         return moved
 

@@ -92,6 +92,27 @@ class Robot:
                 return False
         return self.position_is_free(b)
 
+    def free_fraction(self, a: np.ndarray, b: np.ndarray, samples: int = 16, iterations: int = 8) -> float:
+        """How far along the move ``a`` -> ``b`` (a fraction in [0, 1]) the way is clear: the robot
+        could move to ``a + f (b - a)`` without being refused. 1 when the whole move is free; else the
+        first of ``samples`` even prefixes that is refused, refined by ``iterations`` bisection steps
+        (a resolution of 1 / (samples * 2**iterations)). A refused robot reports it so the planner
+        knows where the obstacle it has not mapped is. About 25 segment tests: only for refusals."""
+        a = np.asarray(a, dtype=np.float64)
+        b = np.asarray(b, dtype=np.float64)
+        if self.segment_is_free(a, b):
+            return 1.0
+        lo, hi = 0.0, 1.0
+        for f in np.linspace(0.0, 1.0, samples + 1)[1:-1]:
+            if not self.segment_is_free(a, a + f * (b - a)):
+                hi = float(f)
+                break
+            lo = float(f)
+        for _ in range(iterations):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if self.segment_is_free(a, a + mid * (b - a)) else (lo, mid)
+        return lo
+
     def try_move(self, T_from: np.ndarray, T_to: np.ndarray) -> bool:
         """Whether the robot may move from pose ``T_from`` to ``T_to`` (4x4); counts refusals.
 

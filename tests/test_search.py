@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from magician.schemas import Box, DroneGridSpace, PlanarSpace, RobotSpace, pose_from_angles
-from magician.service.collision import CollisionChecker
+from magician.service.collision import CollisionChecker, Refusal
 from magician.service.gain import ViewEffect
 from magician.service.search import beam_search
 
@@ -113,22 +113,36 @@ def test_collision_checker_is_exact_between_samples_and_ignores_rotations():
     assert checker.segments_free(np.array([[5.0, 0.29, 0.0]]), np.array([[5.0, 0.29, 0.0]]))[0]  # rotation in place
 
 
-def test_a_refused_move_blocks_the_same_move_from_neighbouring_poses_only():
+def test_a_refused_move_blocks_itself_and_a_patch_where_the_robot_stopped_not_its_neighbours():
     start, target = np.array([0.0, 0.0, 0.0]), np.array([-2.0, 0.0, 0.0])
     checker = CollisionChecker(np.zeros((0, 3)), radius=0.5, blocked_segments=[(start, target)])
     moves = {  # (start, end) -> free?
         ((0, 0, 0), (-2, 0, 0)): False,  # the refused move
         ((-2, 0, 0), (0, 0, 0)): False,  # and back
-        ((0, 2, 0), (-2, 2, 0)): False,  # the same move one step to the side: the same unseen wall
-        ((0, 0, 2), (-2, 0, 2)): False,  # one step up
-        ((0, 0, 0), (0, 2, 0)): True,  # along the wall
+        ((0, 0.5, 0), (-2, 0.5, 0)): False,  # through the patch just ahead of the start (nothing said of the stop)
+        ((-0.75, -2, 0), (-0.75, 2, 0)): False,  # across it
+        ((0, 2, 0), (-2, 2, 0)): True,  # the same move one step to the side: no wall one move wide any more
+        ((0, 0, 2), (-2, 0, 2)): True,  # one step up
+        ((0, 0, 0), (0, 2, 0)): True,  # sideways from where it was stopped
         ((0, 0, 0), (2, 0, 0)): True,  # away from it
         ((0, 0, 0), (0, 0, -2)): True,
-        ((0, 5, 0), (-2, 5, 0)): True,  # far enough to the side
     }
     starts = np.array([a for a, _ in moves], dtype=float)
     ends = np.array([b for _, b in moves], dtype=float)
     assert checker.segments_free(starts, ends).tolist() == list(moves.values())
+
+
+def test_the_patch_stands_where_the_robot_says_it_was_stopped():
+    start, target = np.array([0.0, 0.0, 0.0]), np.array([-4.0, 0.0, 0.0])
+    across = (np.array([[-3.25, -2.0, 0.0], [-0.75, -2.0, 0.0], [-2.0, -2.0, 0.0]]),
+              np.array([[-3.25, 2.0, 0.0], [-0.75, 2.0, 0.0], [-2.0, 2.0, 0.0]]))  # crossing at 3.25, 0.75, 2 m
+    halfway = CollisionChecker(np.zeros((0, 3)), 0.5, [Refusal(start, target, travelled=0.625)])  # stopped 2.5 m on
+    assert halfway.segments_free(*across).tolist() == [False, True, True]
+    touched = CollisionChecker(np.zeros((0, 3)), 0.5, [Refusal(start, target, contact=np.array([-2.0, 0.0, 0.0]))])
+    assert touched.segments_free(*across).tolist() == [True, True, False]
+    bare = CollisionChecker(np.zeros((0, 3)), 0.5, [Refusal(start, target, travelled=0.625)], patches=False)
+    assert bare.n_patch_points == 0 and bare.segments_free(*across).all()
+    assert not bare.segments_free(start[None], target[None])[0]  # the refused segment stays blocked
 
 
 def test_planar_states_are_keyed_modulo_a_full_turn():
