@@ -122,8 +122,15 @@ def write_outputs(result, scene, out: str | Path) -> tuple[Path, Path]:
 
 
 def episode_rows(result, scene) -> list[tuple[str, str]]:
+    """The summary printed after ``magician-sim run``; the motion metrics are derived from the
+    result's record, as the bench derives them (:func:`~magician.simulator.metrics.episode_metrics`)."""
     import numpy as np
 
+    from .metrics import episode_metrics
+
+    motion = episode_metrics(result.poses, result.actions, result.coverage, result.plan_statuses, result.plan_times_s,
+                             max_move_length=scene.spec.action_space().max_move_length)
+    distance_auc = motion["coverage_distance_auc"]
     return [
         ("scene", f"{scene.name} ({len(scene.mesh.faces)} triangles, hash {scene.hash})"),
         ("strategy", result.strategy),
@@ -131,8 +138,16 @@ def episode_rows(result, scene) -> list[tuple[str, str]]:
         ("steps", str(result.steps)),
         ("final coverage", f"{result.final_coverage:.3f}"),
         ("AUC", f"{result.auc:.3f}"),
+        ("path length (m)", f"{motion['path_length_m']:.1f}"),
+        ("coverage-vs-distance AUC", "-" if distance_auc is None else
+         f"{distance_auc:.3f} (budget {result.steps} x {motion['max_move_length_m']:.2f} m)"),
+        ("steps to 90 % of the final", str(motion["steps_to_90"])),
+        ("rotating in place", f"{100 * motion['rotation_fraction']:.0f} % of steps"),
+        ("rotating in place, no gain", f"{100 * motion['idle_rotation_fraction']:.0f} % of steps"),
         ("refused moves", str(result.refused_moves)),
+        ("escapes", str(motion["escapes"])),
         ("plan p50 (ms)", f"{1000 * float(np.median(result.plan_times_s)):.1f}" if result.plan_times_s else "-"),
+        ("plan time per step (ms)", f"{1000 * motion['plan_s_per_step']:.1f}"),
         ("observe p50 (ms)", f"{1000 * float(np.median(result.observe_times_s)):.1f}"),
         ("ground-truth points", str(result.n_gt_points)),
         ("episode wall time (s)", f"{result.wall_time_s:.1f}"),

@@ -1,4 +1,5 @@
-"""Figures of an episode: coverage curve and a top-down trajectory over the scene footprint."""
+"""Figures of an episode: coverage against steps and against distance travelled, and a top-down
+trajectory over the scene footprint."""
 
 from __future__ import annotations
 
@@ -6,6 +7,8 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from .metrics import coverage_vs_distance, rotation_fraction
 
 
 def draw_footprint(ax, mesh, max_faces: int = 60_000) -> None:
@@ -26,13 +29,14 @@ def draw_footprint(ax, mesh, max_faces: int = 60_000) -> None:
 
 
 def plot_episode(result, mesh, path: str | Path, bounds=None, camera_box=None) -> Path:
-    """Write a PNG with the coverage curve (left) and the top-down trajectory (right)."""
+    """Write a PNG with the coverage curve against steps (left), against metres travelled
+    (middle) and the top-down trajectory (right)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, (ax_cov, ax_top) = plt.subplots(1, 2, figsize=(12, 5.2), gridspec_kw={"width_ratios": [1, 1.15]})
+    fig, (ax_cov, ax_dist, ax_top) = plt.subplots(1, 3, figsize=(17, 5.2), gridspec_kw={"width_ratios": [1, 1, 1.15]})
 
     cov = np.asarray(result.coverage)
     ax_cov.plot(np.arange(len(cov)), cov, lw=2, color="tab:blue")
@@ -40,6 +44,7 @@ def plot_episode(result, mesh, path: str | Path, bounds=None, camera_box=None) -
     ax_cov.set(xlabel="step", ylabel="coverage of visible surface", ylim=(0, 1), xlim=(0, max(1, len(cov) - 1)),
                title=f"{result.strategy}: AUC {result.auc:.3f}, final {result.final_coverage:.3f}")
     ax_cov.grid(alpha=0.3)
+    _draw_distance_curve(ax_dist, result)
 
     coll = draw_footprint(ax_top, mesh)
     fig.colorbar(coll, ax=ax_top, label="surface height (m)", shrink=0.8)
@@ -71,6 +76,18 @@ def plot_episode(result, mesh, path: str | Path, bounds=None, camera_box=None) -
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def _draw_distance_curve(ax, result) -> None:
+    """Coverage against metres travelled; a rotation in place is a vertical step at one distance."""
+    distance, cov = coverage_vs_distance(result.poses, result.coverage)
+    ax.plot(distance, cov, lw=2, color="tab:purple")
+    right = 1.03 * float(distance[-1]) if distance[-1] > 0 else 1.0
+    ax.set(xlabel="distance travelled (m)", ylabel="coverage of visible surface", ylim=(0, 1),
+           xlim=(-0.02 * right, right),  # room left of 0: a run that only turned is a vertical line there
+           title=f"path {distance[-1]:.1f} m, {100 * rotation_fraction(result.poses, result.actions):.0f} % of steps "
+           "turning in place")
+    ax.grid(alpha=0.3)
 
 
 def summary_table(rows: Sequence[tuple[str, str]]) -> str:

@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from magician.simulator.bench import report, report_rows, report_tables
@@ -102,6 +103,28 @@ def test_quick_suite_figures_are_pngs_linked_from_the_index(quick):
         assert (out / name).read_bytes()[:8] == PNG_MAGIC, name
         assert f"]({name})" in index, name
     assert "](tables.md)" in index
+
+
+def test_quick_suite_rows_carry_the_motion_metrics_of_their_record(quick):
+    from magician.simulator import metrics
+
+    out, _, _ = quick
+    rows = rows_of(out)
+    for row in rows:
+        assert row["path_length_m"] == pytest.approx(metrics.path_length(row["poses"]))
+        assert row["max_move_length_m"] > 0 and 0.0 <= row["coverage_distance_auc"] <= 1.0
+        assert 0.0 <= row["idle_rotation_fraction"] <= row["rotation_fraction"] <= 1.0
+        assert 0 <= row["steps_to_90"] <= row["steps"] and row["escapes"] == row["plan_statuses"].count("escape")
+        assert row["plan_s_per_step"] == pytest.approx(sum(row["plan_times_s"]) / row["steps"])
+        # no step travels farther than the longest move, so the path fits the distance budget
+        assert row["path_length_m"] <= row["steps"] * row["max_move_length_m"] + 1e-9
+    assert any(row["path_length_m"] > 0 for row in rows)
+    tables = (out / "tables.md").read_text()
+    assert "### Motion" in tables and "acceptance: no run over 30 %" in tables
+    index = (out / "index.md").read_text()
+    for scene in QUICK.scenes:
+        assert (out / f"distance_curves_{scene}.png").read_bytes()[:8] == PNG_MAGIC
+        assert f"](distance_curves_{scene}.png)" in index
 
 
 def test_quick_suite_prints_a_wall_time_estimate(quick):
@@ -370,3 +393,100 @@ def test_the_report_of_hand_made_rows_links_every_figure_it_draws(tmp_path):
     assert not list(tmp_path.glob("trajectory_*.png"))
     tables = (tmp_path / "tables.md").read_text()
     assert "## Sweeps" in tables and "| horizon | 10 | 20 |" in tables
+
+
+# ---------------------------------------------------------------- motion metrics in rows and tables
+
+
+def _recorded(scene: str, strategy: str, start: int, steps: str, **extra) -> dict:
+    """A hand-made row with a record, written before the motion fields existed. ``steps`` spells
+    the moves: ``m`` 1 m forward, ``r`` a quarter turn that gains 0.1 coverage, ``i`` one that
+    gains nothing, ``f`` a refused move, ``h`` a hold; a forward move gains 0.1."""
+    poses, actions, coverage = [np.eye(4)], [], [0.0]
+    for code in steps:
+        T = poses[-1].copy()
+        if code == "m":
+            T[:3, 3] += T[:3, 0]
+        elif code in "ri":
+            T[:3, :3] = T[:3, :3] @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        poses.append(T)
+        actions.append({"m": "forward", "r": "turn_left", "i": "turn_left", "f": "refused:forward",
+                        "h": "hold:no_free_move"}[code])
+        coverage.append(coverage[-1] + (0.1 if code in "mr" else 0.0))
+    record = {"steps": len(steps), "coverage": coverage, "poses": [T.tolist() for T in poses], "actions": actions,
+              "plan_statuses": ["ok"] * len(steps), "plan_times_s": [0.02] * len(steps)}
+    return _row(scene, "outdoor", strategy, start, 0.0, coverage[-1], **{**record, **extra})
+
+
+RECORDED = [_recorded("a", "magician", 0, "mrmm"), _recorded("a", "magician", 1, "miii"),
+            _recorded("a", "random", 0, "iimf")]
+
+
+def test_rows_without_motion_fields_get_them_from_their_record():
+    old = _recorded("a", "magician", 0, "mrifh", plan_statuses=["ok", "escape", "ok", "ok", "no_free_move"])
+    (row,) = report_rows.with_episode_metrics([old], move_length=lambda r: 1.0)
+    assert row["path_length_m"] == pytest.approx(1.0)
+    assert (row["rotation_fraction"], row["idle_rotation_fraction"]) == (pytest.approx(2 / 5), pytest.approx(1 / 5))
+    assert (row["steps_to_90"], row["escapes"], row["max_move_length_m"]) == (2, 1, 1.0)
+    # budget 5 x 1 m: the first metre from 0 to 0.1, then 0.2 (after the turn) held for 4 m
+    assert row["coverage_distance_auc"] == pytest.approx((0.05 + 0.8) / 5)
+    assert row["plan_s_per_step"] == pytest.approx(0.02)
+    assert "path_length_m" not in old, "the input rows are not changed"
+
+
+def test_a_row_s_own_motion_fields_win_and_rows_without_a_record_pass_through():
+    own = {**RECORDED[0], "path_length_m": 99.0}
+    (row,) = report_rows.with_episode_metrics([own])
+    assert row["path_length_m"] == 99.0 and row["rotation_fraction"] == pytest.approx(0.25)
+    assert row["coverage_distance_auc"] is None  # no move length known
+    assert report_rows.with_episode_metrics(HAND_MADE) == HAND_MADE
+
+
+def test_the_idle_rotation_check_names_the_worst_run_and_counts_runs_over_30_percent():
+    table = report_tables.idle_rotation_table(report_rows.with_episode_metrics(RECORDED))
+    assert "| strategy | runs | mean | max (run) | runs over 30 % |" in table
+    assert "| magician | 2 | 0.375 | 0.750 (a start 1) | 1 |" in table
+    assert "| random | 1 | 0.500 | 0.500 (a start 0) | 1 |" in table
+
+
+def test_the_tables_report_the_motion_metrics_of_old_rows():
+    tables = report_tables.tables_markdown(RECORDED)
+    for heading in ("### Motion", "#### Path length (m)", "#### Coverage-vs-distance AUC", "#### Steps to 90 %",
+                    "#### Rotation in place (fraction of steps)", "acceptance: no run over 30 %", "#### Escapes per run",
+                    "#### Plan time per step (ms)"):
+        assert heading in tables, heading
+    assert "| a | 2.0 ± 1.0 | 1.0 ± 0.0 (n=1) |" in tables  # path length: magician 3 m and 1 m, random 1 m
+    distance_auc = tables[tables.index("#### Coverage-vs-distance AUC"):tables.index("#### Steps to 90 %")]
+    assert "| a | – | – |" in distance_auc  # it needs the scene's longest move, unknown here
+    assert "| magician | 2 | 8 | 20 | 20 | 20 | 1.0 |" in tables  # plan per step: 20 ms a plan, one plan a step
+    assert "### Motion" not in report_tables.tables_markdown(HAND_MADE), "rows without a record: no motion tables"
+
+
+def test_the_distance_auc_of_old_rows_takes_the_move_length_from_their_scene():
+    class Space:
+        max_move_length = 1.0
+
+    class Spec:
+        def action_space(self):
+            return Space()
+
+    class Scene:
+        spec = Spec()
+
+    def scene_of(row):
+        if row["start"] == 1:
+            raise ValueError("that scene no longer loads")
+        return Scene() if row["strategy"] == "magician" else None
+
+    rows = report_rows.with_episode_metrics(RECORDED, report.move_length_from(scene_of))
+    # magician 0, mrmm over a 4 m budget: 0.05 + 0.25 + 0.35 + 0.4 (the last metre held at 0.4)
+    assert rows[0]["coverage_distance_auc"] == pytest.approx(1.05 / 4)
+    assert rows[1]["coverage_distance_auc"] is None and rows[2]["coverage_distance_auc"] is None
+    assert report.move_length_from(None) is None
+
+
+def test_the_report_draws_coverage_against_distance_beside_the_curves(tmp_path):
+    index = report.write_report(tmp_path, RECORDED).read_text()
+    assert (tmp_path / "distance_curves_a.png").read_bytes()[:8] == PNG_MAGIC
+    assert index.index("](curves_a.png)") < index.index("](distance_curves_a.png)")
+    assert not (report.write_report(tmp_path / "old", HAND_MADE).parent / "distance_curves_a.png").exists()

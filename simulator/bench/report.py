@@ -3,7 +3,11 @@ an index page, all rebuilt from ``results.jsonl`` (one JSON object per run, see
 :mod:`.runner`).
 
 Everything here is a pure function of the rows (plus the scene meshes for the trajectory figures),
-so ``magician-bench --report-only`` gives exactly what the runs wrote.
+so ``magician-bench --report-only`` gives exactly what the runs wrote. Rows written before the
+motion metrics (path length, coverage against distance, rotation in place, steps to 90 %, escapes,
+plan time per step) get them computed from their own poses, actions and coverage; the
+coverage-vs-distance AUC of such a row also needs its scene's longest move, from the scene when it
+still loads with the same mesh, else it shows "–".
 
 Statistics (DESIGN §8, supplementary Fig. 9):
 
@@ -26,8 +30,8 @@ import json
 from pathlib import Path
 from typing import Callable, Iterable, Optional, Sequence
 
-from .report_figures import plot_curves, plot_std_chart, plot_trajectory, trajectory_row
-from .report_rows import failures, main_groups, ordered_scenes, successful
+from .report_figures import plot_curves, plot_distance_curves, plot_std_chart, plot_trajectory, trajectory_row
+from .report_rows import failures, main_groups, ordered_scenes, successful, with_episode_metrics
 from .report_tables import tables_markdown
 
 TABLES_FILE = "tables.md"
@@ -44,6 +48,27 @@ def trajectory_file(scene: str) -> str:
     return f"trajectory_{scene}.png"
 
 
+def distance_curves_file(scene: str) -> str:
+    return f"distance_curves_{scene}.png"
+
+
+def move_length_from(scene_of: Optional[Callable[[dict], object]]) -> Optional[Callable[[dict], Optional[float]]]:
+    """``move_length(row)`` for :func:`.report_rows.with_episode_metrics`: the longest move of the
+    row's scene, for rows written before they carried it (``None`` when the scene cannot be had:
+    no ``scene_of``, a changed mesh, a scene that no longer loads)."""
+    if scene_of is None:
+        return None
+
+    def move_length(row: dict) -> Optional[float]:
+        try:
+            scene = scene_of(row)
+        except (ValueError, OSError, KeyError):  # an unknown scene, a mesh file gone, a row without its source
+            return None
+        return None if scene is None else float(scene.spec.action_space().max_move_length)
+
+    return move_length
+
+
 def index_markdown(rows: Sequence[dict], figures: dict[str, list[str]], notes: Sequence[str] = ()) -> str:
     """``index.md``: what ran, where the tables are, and every figure (embedded and linked)."""
     done = successful(rows)
@@ -55,7 +80,8 @@ def index_markdown(rows: Sequence[dict], figures: dict[str, list[str]], notes: S
              f"{len(done)} finished runs (suite {', '.join(suites)}; planner device {', '.join(devices)}), "
              f"{len(failed)} failed; run time of the finished runs {wall / 60:.1f} min. "
              "Regenerate with `magician-bench --report-only --out <this folder>`.", "",
-             f"- [Tables: AUC, final coverage, std, novel views, refused moves, plan time]({TABLES_FILE})",
+             f"- [Tables: AUC, final coverage, std, novel views, refused moves, path length, coverage against "
+             f"distance, rotation in place, steps to 90 %, escapes, plan time]({TABLES_FILE})",
              "- [Raw results, one JSON line per run](results.jsonl)"]
     if figures.get("std"):
         parts += [f"- [Std of the final coverage (Fig. 9)]({STD_CHART_FILE})"]
@@ -64,9 +90,12 @@ def index_markdown(rows: Sequence[dict], figures: dict[str, list[str]], notes: S
         parts += ["## Std of the final coverage over starts", "", f"![std of final coverage]({STD_CHART_FILE})", ""]
     for scene in figures.get("scenes", []):
         parts += [f"## {scene}", ""]
-        curve, trajectory = curves_file(scene), trajectory_file(scene)
+        curve, distance, trajectory = curves_file(scene), distance_curves_file(scene), trajectory_file(scene)
         if curve in figures.get("files", []):
             parts += [f"[coverage curves]({curve})", "", f"![coverage curves of {scene}]({curve})", ""]
+        if distance in figures.get("files", []):
+            parts += [f"[coverage against distance]({distance})", "",
+                      f"![coverage against distance in {scene}]({distance})", ""]
         if trajectory in figures.get("files", []):
             parts += [f"[trajectory]({trajectory})", "", f"![trajectory in {scene}]({trajectory})", ""]
     return "\n".join(parts)
@@ -88,6 +117,7 @@ def write_report(
     the tables, the std chart and the index are always rewritten."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    rows = with_episode_metrics(rows, move_length_from(scene_of))  # rows older than the motion metrics
     (out / TABLES_FILE).write_text(tables_markdown(rows))
     groups = main_groups(rows)
     main = groups[0] if groups else []
@@ -104,13 +134,16 @@ def write_report(
     for scene in scenes:
         if scene in redraw:
             plot_curves(main, scene, out / curves_file(scene))
+            if any(r["scene"] == scene and r.get("poses") is not None for r in main):
+                plot_distance_curves(main, scene, out / distance_curves_file(scene))
             row = trajectory_row(main, scene)
             stale = row is not None and (drawn.get(scene) != row["key"] or not (out / trajectory_file(scene)).exists())
             world = scene_of(row) if (scene_of is not None and stale) else None
             if world is not None:
                 plot_trajectory(row, world, out / trajectory_file(scene))
                 drawn[scene] = row["key"]
-        figures["files"] += [name for name in (curves_file(scene), trajectory_file(scene)) if (out / name).exists()]
+        names = (curves_file(scene), distance_curves_file(scene), trajectory_file(scene))
+        figures["files"] += [name for name in names if (out / name).exists()]
     drawn_path.write_text(json.dumps(drawn, indent=1) + "\n")
     if len(groups) > 1:
         notes = list(notes) + [f"This folder holds {len(groups)} configurations (see {TABLES_FILE}); the figures show "

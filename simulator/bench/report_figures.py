@@ -1,5 +1,6 @@
-"""The figures of the benchmark report: coverage curves, the Fig. 9 std chart, and trajectory figures
-(top-down and an oblique ray-cast view, the path coloured by step)."""
+"""The figures of the benchmark report: coverage curves (against steps and against distance
+travelled), the Fig. 9 std chart, and trajectory figures (top-down and an oblique ray-cast view, the
+path coloured by step)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,15 @@ from typing import Optional, Sequence
 
 import numpy as np
 
-from .report_rows import STRATEGY_ORDER, cell_stats, ordered_scenes, ordered_strategies, std_of_final_coverage
+from ..metrics import coverage_vs_distance
+from .report_rows import (
+    STRATEGY_ORDER,
+    cell_stats,
+    metric_value,
+    ordered_scenes,
+    ordered_strategies,
+    std_of_final_coverage,
+)
 
 
 def _pyplot():
@@ -46,6 +55,40 @@ def plot_curves(rows: Sequence[dict], scene: str, path: str | Path) -> Path:
            title=f"{scene}: mean ± std over starts")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_distance_curves(rows: Sequence[dict], scene: str, path: str | Path) -> Path:
+    """Coverage against metres travelled in one scene: one line per run (the runs travel different
+    distances, so there is no common axis to average on), its end marked, and per strategy the
+    mean path length and coverage-vs-distance AUC in the legend."""
+    plt = _pyplot()
+    mine = [r for r in rows if r["scene"] == scene and r.get("poses") is not None]
+    strategies = ordered_strategies(mine)
+    colours = _strategy_colours(strategies)
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    farthest = 0.0
+    for strategy in strategies:
+        runs = [r for r in mine if r["strategy"] == strategy]
+        curves = [coverage_vs_distance(r["poses"], r["coverage"]) for r in runs]
+        aucs = [v for v in (metric_value(r, "coverage_distance_auc") for r in runs) if v is not None]
+        label = (f"{strategy} (n={len(runs)}, path {np.mean([d[-1] for d, _ in curves]):.1f} m"
+                 + (f", dist. AUC {np.mean(aucs):.3f})" if aucs else ")"))
+        for i, (distance, coverage) in enumerate(curves):
+            farthest = max(farthest, float(distance[-1]))
+            ax.plot(distance, coverage, color=colours[strategy], lw=1.5, alpha=0.75, label=label if i == 0 else None)
+            ax.scatter([distance[-1]], [coverage[-1]], color=colours[strategy], marker="x", s=30, zorder=3)
+    right = 1.03 * farthest if farthest > 0 else 1.0
+    # A little room left of 0: a run that only turned is a vertical line at 0 m, not hidden by the axis.
+    ax.set(xlabel="distance travelled (m)", ylabel="coverage of the visible surface", xlim=(-0.02 * right, right),
+           ylim=(0, 1.02), title=f"{scene}: coverage against distance, one line per start (x: end)")
+    ax.grid(alpha=0.3)
+    if strategies:
+        ax.legend(loc="upper left", fontsize=8)  # the curves rise to the right: the upper left stays clear
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=110)

@@ -8,11 +8,14 @@ import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
+from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
 from magician.schemas import STRATEGY_NAMES
+
+from ..metrics import episode_metrics
+from .config import canonical_settings
 
 STRATEGY_ORDER = STRATEGY_NAMES
 """Column order of the tables (the DESIGN §7 strategies; other names follow alphabetically)."""
@@ -56,9 +59,40 @@ def failures(rows: Iterable[dict]) -> list[dict]:
     return [r for r in rows if r.get("error") and r["key"] not in done]
 
 
+EPISODE_METRICS = ("path_length_m", "coverage_distance_auc", "max_move_length_m", "rotation_fraction",
+                   "idle_rotation_fraction", "steps_to_90", "escapes", "plan_s_per_step")
+"""Row fields derived from the episode's record (:func:`magician.simulator.metrics.episode_metrics`)."""
+
+_RECORD = ("poses", "actions", "coverage", "plan_statuses", "plan_times_s")
+
+
+def with_episode_metrics(rows: Iterable[dict],
+                         move_length: Optional[Callable[[dict], Optional[float]]] = None) -> list[dict]:
+    """The rows, each with the :data:`EPISODE_METRICS` it lacks computed from its own record, so
+    that a ``results.jsonl`` written before those fields existed still reports them.
+
+    A row's own values win; a row without a record (a failed run) is passed through as it is.
+    ``move_length(row)`` gives the action space's longest move for a row that does not carry
+    ``max_move_length_m`` (the report asks the row's scene); without it, or when it returns
+    ``None``, that row's coverage-vs-distance AUC stays unknown."""
+    out = []
+    for row in rows:
+        missing = [name for name in EPISODE_METRICS if row.get(name) is None]
+        if not missing or row.get("error") or any(row.get(name) is None for name in _RECORD):
+            out.append(row)
+            continue
+        length = row.get("max_move_length_m")
+        if length is None and move_length is not None:
+            length = move_length(row)
+        derived = episode_metrics(*(row[name] for name in _RECORD), max_move_length=length)
+        out.append({**row, **{name: derived[name] for name in missing}})
+    return out
+
+
 def configuration_of(row: dict) -> str:
     """What makes rows comparable in one main table: steps, seed and planner settings."""
-    return json.dumps({"steps": row["steps"], "seed": row["seed"], "settings": row["settings"]}, sort_keys=True)
+    return json.dumps({"steps": row["steps"], "seed": row["seed"], "settings": canonical_settings(row["settings"])},
+                      sort_keys=True)
 
 
 def main_groups(rows: Iterable[dict]) -> list[list[dict]]:

@@ -7,6 +7,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from .config import setting_of
 from .report_rows import (
     KINDS,
     STRATEGY_ORDER,
@@ -21,6 +22,7 @@ from .report_rows import (
     ordered_strategies,
     std_of_final_coverage,
     successful,
+    with_episode_metrics,
 )
 
 SWEEP_TITLES = {
@@ -38,11 +40,12 @@ def _markdown(header: Sequence[str], body: Sequence[Sequence[str]]) -> str:
     return "\n".join(lines)
 
 
-def metric_table(rows: Sequence[dict], metric: str, digits: int = 3) -> str:
+def metric_table(rows: Sequence[dict], metric: str, digits: int = 3, scale: float = 1.0) -> str:
     """One row per scene grouped outdoor / indoor, one column per strategy, an Average row per
-    group and one over all scenes (the layout of supplementary Tables 6-7)."""
+    group and one over all scenes (the layout of supplementary Tables 6-7). ``scale`` multiplies
+    the values for display (1000: seconds shown as milliseconds)."""
     strategies = ordered_strategies(rows)
-    stats = cell_stats(rows, metric)
+    stats = {key: Stat(stat.mean * scale, stat.std * scale, stat.n) for key, stat in cell_stats(rows, metric).items()}
     most_starts = max((s.n for s in stats.values()), default=0)
 
     def cell(stat: Optional[Stat], total_scenes: int = 0) -> str:
@@ -90,22 +93,81 @@ def std_table(rows: Sequence[dict]) -> str:
 
 
 def timing_table(rows: Sequence[dict]) -> str:
-    """Per strategy: runs, plans, plan time p50 / p95, mean episode wall time."""
+    """Per strategy: runs, plans, plan time p50 / p95, plan time per step (all plan time over the
+    steps, the mean over runs), mean episode wall time."""
     body = []
     for strategy in ordered_strategies(rows):
         mine = [r for r in rows if r["strategy"] == strategy]
         plans = np.concatenate([np.asarray(r["plan_times_s"], dtype=float) for r in mine]) if mine else np.array([])
         p50 = f"{1000 * np.median(plans):.0f}" if len(plans) else "–"
         p95 = f"{1000 * np.percentile(plans, 95):.0f}" if len(plans) else "–"
+        per_step = [v for v in (metric_value(r, "plan_s_per_step") for r in mine) if v is not None]
+        per_step_text = f"{1000 * np.mean(per_step):.0f}" if per_step else "–"
         wall = np.mean([r.get("end_to_end_s", r["wall_time_s"]) for r in mine])
-        body.append([strategy, str(len(mine)), str(len(plans)), p50, p95, f"{wall:.1f}"])
-    return _markdown(["strategy", "runs", "plans", "plan p50 (ms)", "plan p95 (ms)", "episode wall (s, mean)"], body)
+        body.append([strategy, str(len(mine)), str(len(plans)), p50, p95, per_step_text, f"{wall:.1f}"])
+    return _markdown(["strategy", "runs", "plans", "plan p50 (ms)", "plan p95 (ms)", "plan per step (ms, mean)",
+                      "episode wall (s, mean)"], body)
+
+
+IDLE_ROTATION_LIMIT = 0.30
+"""The acceptance bound: no run spends more than this fraction of its steps rotating in place
+without gaining coverage."""
+
+MOTION_NOTE = (
+    "From each run's poses, actions and coverage. **Path length**: metres the camera centre travelled. "
+    "**Coverage-vs-distance AUC**: the area under coverage against metres travelled over [0, B], divided by B, "
+    "where B = steps × the scene's longest move (the farthest the step budget can take the robot), trapezoid "
+    "rule; past the run's own path the coverage stays at its final value, so a run that never moves scores "
+    "its final coverage. **Rotation in place**: a step whose camera turned without its centre moving "
+    "(a refused move or a hold is not a rotation); *without coverage gain* when the coverage did not rise over "
+    "that step, not by one ground-truth point. **Steps to 90 %**: the first step at which the coverage "
+    "reached 90 % of the run's own final coverage. **Escapes**: plans with status `escape`. "
+    "**Plan time per step**: all plan time divided by the steps.")
+
+
+def idle_rotation_table(rows: Sequence[dict], limit: float = IDLE_ROTATION_LIMIT) -> str:
+    """Per strategy, the acceptance check on single runs (a mean hides the worst run): runs, the
+    mean and the largest fraction of steps rotating in place without gaining coverage, which run
+    that was, and how many runs exceed ``limit``."""
+    body = []
+    for strategy in ordered_strategies(rows):
+        mine = [(value, r) for r in rows if r["strategy"] == strategy
+                and (value := metric_value(r, "idle_rotation_fraction")) is not None]
+        if not mine:
+            body.append([strategy, "0", "–", "–", "–"])
+            continue
+        worst, worst_row = max(mine, key=lambda pair: pair[0])
+        over = sum(1 for value, _ in mine if value > limit)
+        where = f" ({worst_row['scene']} start {worst_row['start']})" if worst > 0 else ""
+        body.append([strategy, str(len(mine)), f"{np.mean([v for v, _ in mine]):.3f}", f"{worst:.3f}{where}", str(over)])
+    return _markdown(["strategy", "runs", "mean", "max (run)", f"runs over {100 * limit:.0f} %"], body)
+
+
+def motion_sections(group: Sequence[dict]) -> list[str]:
+    """The markdown lines of the motion tables of one configuration (none when no row of it has
+    a record to compute them from)."""
+    if not any(metric_value(r, "path_length_m") is not None for r in group):
+        return []
+    parts = ["### Motion", "", MOTION_NOTE, ""]
+    for title, metric, digits, scale in (
+            ("Path length (m)", "path_length_m", 1, 1.0),
+            ("Coverage-vs-distance AUC (distance budget: steps × longest move)", "coverage_distance_auc", 3, 1.0),
+            ("Steps to 90 % of the final coverage", "steps_to_90", 1, 1.0),
+            ("Rotation in place (fraction of steps)", "rotation_fraction", 3, 1.0)):
+        parts += [f"#### {title}", "", metric_table(group, metric, digits, scale), ""]
+    parts += [f"#### Rotation in place without coverage gain (fraction of steps; acceptance: no run over "
+              f"{100 * IDLE_ROTATION_LIMIT:.0f} %)", "", idle_rotation_table(group), "",
+              metric_table(group, "idle_rotation_fraction"), ""]
+    parts += ["#### Escapes per run", "", metric_table(group, "escapes", digits=1), ""]
+    parts += ["#### Plan time per step (ms)", "", metric_table(group, "plan_s_per_step", digits=0, scale=1000.0), ""]
+    return parts
 
 
 def describe_settings(settings: dict) -> str:
     s = settings
     return (f"N_d (horizon) {s['horizon']}, N_b (beam width) {s['beam_width']}, N_f (execute steps) "
-            f"{s['execute_steps']}, planning resolution x{s['planning_scale']:g}, proxy density x{s['proxy_density']:g}")
+            f"{s['execute_steps']}, planning resolution x{s['planning_scale']:g}, proxy density x{s['proxy_density']:g}, "
+            f"occupancy {setting_of(s, 'occupancy')}, discount {setting_of(s, 'discount'):g}")
 
 
 def sweep_tables(rows: Sequence[dict]) -> list[tuple[str, str]]:
@@ -124,7 +186,7 @@ def sweep_tables(rows: Sequence[dict]) -> list[tuple[str, str]]:
         for name, value in (row.get("sweep") or {}).items():
             base = {**row, "settings": row["base_settings"]}
             sweeps[(configuration_of(base), name)].add(value)
-            sweeps[(configuration_of(base), name)].add(row["base_settings"][name])
+            sweeps[(configuration_of(base), name)].add(setting_of(row["base_settings"], name))
             bases[configuration_of(base)] = base
     out = []
     for (config, name), values in sorted(sweeps.items(), key=lambda kv: kv[0][1]):
@@ -160,12 +222,14 @@ def sweep_tables(rows: Sequence[dict]) -> list[tuple[str, str]]:
             body.append([f"{strategy} plan p50 (ms)"] + plan_cells)
             body.append([f"{strategy} runs"] + run_cells)
         title = f"{name}: {SWEEP_TITLES.get(name, name)}; others at {describe_settings(base['settings'])}"
-        out.append((title, _markdown([name] + [f"{v:g}" for v in values], body)))
+        out.append((title, _markdown([name] + [f"{v:g}" if isinstance(v, (int, float)) else str(v) for v in values], body)))
     return out
 
 
 def tables_markdown(rows: Sequence[dict]) -> str:
-    """The whole ``tables.md``."""
+    """The whole ``tables.md``; rows written before the motion metrics existed get them computed
+    from their record (:func:`.report_rows.with_episode_metrics`)."""
+    rows = with_episode_metrics(rows)
     parts = ["# Benchmark tables", "",
              "Cells are `mean ± std` over start poses (population std, ddof = 0). An **Average** row is the "
              "mean of its scenes' means ± the mean of their stds. Strategies are named as in DESIGN §7 "
@@ -190,6 +254,7 @@ def tables_markdown(rows: Sequence[dict]) -> str:
                       "Covered fraction of the surface that the scene's novel views see, at the end of the run.", "",
                       metric_table(group, "novel_view_coverage"), ""]
         parts += ["### Refused moves per run", "", metric_table(group, "refused_moves", digits=1), ""]
+        parts += motion_sections(group)
         parts += ["### Plan time", "", timing_table(group), ""]
     sweeps = sweep_tables(rows)
     if sweeps:

@@ -168,6 +168,7 @@ def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: Planner
     from magician.client import PlannerError
 
     from ..episode import EpisodeConfig, run_episode
+    from ..metrics import episode_metrics
 
     scene = scenes.scene(run.scene)
     row = base_row(run, scene, suite)
@@ -176,7 +177,8 @@ def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: Planner
     s = run.settings
     config = EpisodeConfig(steps=run.steps, start=run.start, strategy=run.strategy, seed=run.seed, horizon=s.horizon,
                            beam_width=s.beam_width, execute_steps=s.execute_steps, planning_scale=s.planning_scale,
-                           proxy_density=s.proxy_density, plan_timeout=plan_timeout)
+                           proxy_density=s.proxy_density, occupancy=s.occupancy, discount=s.discount,
+                           plan_timeout=plan_timeout)
     t0 = time.perf_counter()
     try:
         client = connection.client()
@@ -184,9 +186,11 @@ def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: Planner
     except PlannerError as exc:
         return {**row, "error": f"{type(exc).__name__}: {exc}", "end_to_end_s": time.perf_counter() - t0, "finished_at": _now()}
     health = connection.health
+    motion = episode_metrics(result.poses, result.actions, result.coverage, result.plan_statuses, result.plan_times_s,
+                             max_move_length=scene.spec.action_space().max_move_length)
     return {
         **dataclasses.asdict(result), **row, "error": None,
-        "novel_view_coverage": result.extra.get("novel_view_coverage"),
+        "novel_view_coverage": result.extra.get("novel_view_coverage"), **motion,
         "end_to_end_s": time.perf_counter() - t0, "finished_at": _now(),
         "planner_version": getattr(health, "version", None), "planner_device": getattr(health, "device", None),
         "daemon_threads": connection.threads if connection.owns_daemon else None,
