@@ -25,9 +25,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from magician.schemas import ObserveRequest, PlannerOptions  # noqa: E402
+from magician.schemas import OCCUPANCY_MODELS, ObserveRequest, PlannerOptions  # noqa: E402
 from magician.service.device import resolve_device  # noqa: E402
 from magician.service.naive_planner import naive_plan  # noqa: E402
+from magician.service.occupancy import create_occupancy  # noqa: E402
 from magician.service.session_state import SessionState  # noqa: E402
 from magician.service.strategies import STRATEGIES  # noqa: E402
 from magician.simulator.episode import EpisodeConfig, session_spec_for  # noqa: E402
@@ -48,6 +49,9 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=7, help="plan() calls timed at each checkpoint")
     parser.add_argument("--planning-scale", type=float, default=None, help="planning resolution / sensor resolution")
     parser.add_argument("--proxy-density", type=float, default=1.0)
+    parser.add_argument("--occupancy", default="geometric", choices=OCCUPANCY_MODELS,
+                        help="occupancy model of the session (default: %(default)s)")
+    parser.add_argument("--occupancy-weights", default=None, help="weights name of a learned model (default: shipped)")
     parser.add_argument("--no-naive", action="store_true", help="skip the naive reference (slow)")
     parser.add_argument("--out", default="runs/bench/plan_latency.json")
     args = parser.parse_args(argv)
@@ -61,16 +65,18 @@ def main(argv=None) -> int:
     rig = simulator_for(scene)
     sensor, robot = rig.sensor, rig.robot
     spec = session_spec_for(scene, EpisodeConfig(strategy="magician", start=args.start), sensor)
-    updates = {"planner": PlannerOptions(proxy_density=args.proxy_density)}
+    options = PlannerOptions(proxy_density=args.proxy_density, occupancy=args.occupancy,
+                             occupancy_weights=args.occupancy_weights)
+    updates = {"planner": options}
     if args.planning_scale is not None:
         updates["planning_intrinsics"] = spec.sensor_intrinsics.scaled(args.planning_scale)
     spec = spec.model_copy(update=updates)
-    state = SessionState("bench", spec, device, STRATEGIES[spec.strategy])
+    state = SessionState("bench", spec, device, STRATEGIES[spec.strategy], create_occupancy(options))
     params = spec.params
     camera = spec.planning_camera
     print(f"device {device} ({torch.get_num_threads()} threads), scene {scene.name}, {len(state.proxies)} proxies "
           f"(spacing {state.proxies.spacing:.2f} m), planning {camera.width}x{camera.height}, "
-          f"N_b={params.beam_width} N_d={params.horizon}", flush=True)
+          f"N_b={params.beam_width} N_d={params.horizon}, occupancy {args.occupancy}", flush=True)
 
     pose = scene.spec.start_pose(args.start)
     frames, observe_s, rows = [], [], []
@@ -107,6 +113,7 @@ def main(argv=None) -> int:
 def measure(state, frames, params, step, repeats, with_naive) -> dict:
     times, plans = [], []
     for _ in range(repeats):
+        state.occupancy.forget_prediction()  # every plan of an episode follows a new frame: time the prediction too
         t0 = time.perf_counter()
         plans.append(state.strategy(state.view(), params, False).result)  # measured, not applied to the episode
         times.append(time.perf_counter() - t0)
@@ -118,7 +125,7 @@ def measure(state, frames, params, step, repeats, with_naive) -> dict:
         "renders_per_s": plan.stats.n_poses_rendered / max(plan.stats.stage_times_s["render"], 1e-9),
         "ms_per_distinct_pose": 1000 * percentile(times, 50) / max(plan.stats.n_poses_rendered, 1),
     }
-    if with_naive:
+    if with_naive and state.spec.planner.occupancy == "geometric":  # the naive reference knows the geometric model only
         t0 = time.perf_counter()
         actions, gains, _, renders = naive_plan(state, frames, params)
         row["naive_s"] = time.perf_counter() - t0
@@ -131,14 +138,17 @@ def measure(state, frames, params, step, repeats, with_naive) -> dict:
 def format_row(r: dict) -> str:
     naive = f", naive {r['naive_s']:.2f} s ({r['naive_over_optimised']:.1f}x, same answer: {r['same_answer']})" if "naive_s" in r else ""
     return (f"step {r['step']:3d}: plan p50 {1000 * r['plan_p50_s']:.0f} ms, p95 {1000 * r['plan_p95_s']:.0f} ms, "
-            f"{r['poses_rendered']} poses, {r['gaussians']} Gaussians, {r['ms_per_distinct_pose']:.2f} ms/pose{naive}")
+            f"occupancy {1000 * r['stages_s'].get('occupancy', 0.0):.0f} ms, {r['poses_rendered']} poses, "
+            f"{r['gaussians']} Gaussians, {r['ms_per_distinct_pose']:.2f} ms/pose{naive}")
 
 
 def print_table(report: dict) -> None:
-    head = ("step", "plan p50 ms", "plan p95 ms", "poses", "ms/pose", "renders/s", "Gaussians", "naive s", "naive/opt", "same")
+    head = ("step", "plan p50 ms", "plan p95 ms", "occupancy ms", "poses", "ms/pose", "renders/s", "Gaussians", "naive s",
+            "naive/opt", "same")
     print("\n| " + " | ".join(head) + " |\n|" + "---|" * len(head))
     for r in report["checkpoints"]:
-        cells = (r["step"], f"{1000 * r['plan_p50_s']:.0f}", f"{1000 * r['plan_p95_s']:.0f}", r["poses_rendered"],
+        cells = (r["step"], f"{1000 * r['plan_p50_s']:.0f}", f"{1000 * r['plan_p95_s']:.0f}",
+                 f"{1000 * r['stages_s'].get('occupancy', 0.0):.0f}", r["poses_rendered"],
                  f"{r['ms_per_distinct_pose']:.2f}", f"{r['renders_per_s']:.0f}", r["gaussians"],
                  f"{r.get('naive_s', float('nan')):.2f}", f"{r.get('naive_over_optimised', float('nan')):.1f}",
                  r.get("same_answer", "-"))

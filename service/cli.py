@@ -46,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default=_FIELDS["device"].default, choices=DEVICE_CHOICES, help=_help("device"))
     parser.add_argument("--zenoh-config", metavar="FILE", help=_help("zenoh_config"))
     parser.add_argument("--max-sessions", type=int, default=_FIELDS["max_sessions"].default, metavar="N", help=_help("max_sessions"))
+    parser.add_argument("--occupancy-weights", action="append", default=[], metavar="DIR", help=_help("occupancy_weights"))
     parser.add_argument(
         "--log-level", default=_FIELDS["log_level"].default,
         choices=("debug", "info", "warning", "error"), help=_help("log_level"),

@@ -16,7 +16,8 @@ from __future__ import annotations
 import logging
 import time
 import uuid
-from typing import Any, Callable, Mapping
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
 
 import torch
 from pydantic import BaseModel, ValidationError
@@ -48,6 +49,7 @@ from magician.schemas.keys import PLANNER_PROCEDURES, SESSION_PROCEDURES, check_
 
 from . import __version__
 from .errors import ServiceError
+from .occupancy import WeightsError, create_occupancy
 from .session_state import SessionState
 from .session_view import Strategy
 from .strategies import STRATEGIES
@@ -59,9 +61,10 @@ class Dispatcher:
     worker thread owns it."""
 
     def __init__(self, planner_name: str, device: torch.device | str, max_sessions: int = 64,
-                 strategies: Mapping[str, Strategy] = STRATEGIES):
+                 strategies: Mapping[str, Strategy] = STRATEGIES, weights_dirs: Sequence[str | Path] = ()):
         self.planner = check_name(planner_name)
         self.strategies = dict(strategies)
+        self.weights_dirs = [Path(d) for d in weights_dirs]  # searched before the shipped occupancy weights
         self.device = torch.device(device)
         self.max_sessions = max_sessions
         self.sessions: dict[str, SessionState] = {}
@@ -174,7 +177,12 @@ class Dispatcher:
                     f"session id {session_id!r} is already in use; choose another id or attach to the session",
                     {"session_id": session_id},
                 )
-        self.sessions[session_id] = SessionState(session_id, spec, self.device, self.strategies[spec.strategy])
+        try:
+            occupancy = create_occupancy(spec.planner, self.weights_dirs)
+        except WeightsError as exc:
+            raise ServiceError(ErrorCode.INVALID_ARGUMENT, f"planner.occupancy_weights: {exc}",
+                               {"occupancy": spec.planner.occupancy, "weights": spec.planner.occupancy_weights}) from None
+        self.sessions[session_id] = SessionState(session_id, spec, self.device, self.strategies[spec.strategy], occupancy)
         log.info("session %s created (strategy %s, %s)", session_id, spec.strategy, spec.action_space.kind)
         return CreateSessionReply(session_id=session_id, spec=spec)
 

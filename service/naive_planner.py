@@ -68,7 +68,7 @@ def naive_plan(state, frames, params: PlanParams):
     spec = state.spec
     space = spec.action_space
     proxies = replay_proxies(state, frames)
-    gaussians = build_gaussians(proxies, state.occupancy.predict(proxies))
+    gaussians = build_gaussians(proxies, state.occupancy.predict(proxies), drop_hidden=state.occupancy.drops_hidden)
     radius = state.collision_radius
     obstacles = obstacle_points(state.view(), radius / 2.0, gaussians.means)
     refused = CollisionChecker(np.zeros((0, 3)), radius, state.refused_segments)  # only the refused moves

@@ -165,7 +165,11 @@ class ProxyPoints:
       outdoor scenes. A point that a later frame uncarves again keeps a distance that may be too
       long until a frame with surface near it arrives;
     - ``swept`` [P] bool: within the robot's body radius of where the camera has been
-      (:meth:`sweep`), hence free whatever the frames say.
+      (:meth:`sweep`), hence free whatever the frames say;
+    - ``occlusion_depth`` [P] float32: metres, the minimum over the frames that found the point
+      behind (or on) the observed surface of how far behind it lay (z-depth minus observed depth,
+      clamped at 0); ``+inf`` until one did. Small on the seen surface and just behind it, large
+      deep inside what was seen only from one side: what a thick-shell prior reads.
 
     Derived: :attr:`carved`, :attr:`observed`.
     """
@@ -220,6 +224,7 @@ class ProxyPoints:
         self.view_hist = torch.zeros((p, VIEW_ELEVATION_BINS, VIEW_AZIMUTH_BINS), dtype=torch.bool, device=dev)
         self.surface_distance = torch.full((p,), math.inf, dtype=torch.float32, device=dev)
         self.swept = torch.zeros(p, dtype=torch.bool, device=dev)
+        self.occlusion_depth = torch.full((p,), math.inf, dtype=torch.float32, device=dev)
 
     # Tolerances in metres.
     @property
@@ -248,9 +253,10 @@ class ProxyPoints:
         threshold = self.config.score_threshold * n_in_frustum.to(torch.float32)
         return (n_in_frustum > 0) & (n_behind.to(torch.float32) < threshold)
 
-    def sweep(self, start: np.ndarray, end: np.ndarray, radius: float) -> None:
+    def sweep(self, start: np.ndarray, end: np.ndarray, radius: float) -> torch.Tensor:
         """Mark free the points within ``radius`` metres of the segment ``start`` → ``end`` [3]
-        (world metres): space the robot's body has been in.
+        (world metres): space the robot's body has been in. Returns the [P] bool mask of the
+        points this call newly marked.
 
         Carving alone never frees the space right around the camera: the frustum is narrow near its
         apex and points beside or behind the camera are never in view. There the geometric prior
@@ -259,7 +265,7 @@ class ProxyPoints:
         the default suite turned on the spot for 95 steps).
         """
         if not radius > 0:
-            return
+            return torch.zeros(len(self), dtype=torch.bool, device=self.device)
         a = torch.as_tensor(np.asarray(start, dtype=np.float64), dtype=torch.float32, device=self.device)
         b = torch.as_tensor(np.asarray(end, dtype=np.float64), dtype=torch.float32, device=self.device)
         ab = b - a
@@ -267,7 +273,9 @@ class ProxyPoints:
         relative = self.positions - a
         t = (relative @ ab / length2).clamp(0.0, 1.0) if length2 > 0 else torch.zeros(len(self), device=self.device)
         distance = torch.linalg.vector_norm(relative - t[:, None] * ab, dim=1)
-        self.swept |= distance < radius
+        newly = (distance < radius) & ~self.swept
+        self.swept |= newly
+        return newly
 
     @property
     def observed(self) -> torch.Tensor:
@@ -306,7 +314,9 @@ class ProxyPoints:
         T = torch.as_tensor(T_wc, dtype=torch.float64, device=self.device)
         if T.shape != (4, 4):
             raise ValueError(f"T_wc must be 4x4, got {list(T.shape)}")
-        in_frustum, behind, vote_index, vote_bin = self._carve(depth_t.to(torch.float32), intrinsics, T, sensor_range)
+        in_frustum, behind, signed, vote_index, vote_bin = self._carve(depth_t.to(torch.float32), intrinsics, T,
+                                                                       sensor_range)
+        occlusion = torch.where(behind, signed.clamp_min(0.0), torch.full_like(signed, math.inf))
         n_in_frustum = self.n_in_frustum + in_frustum.to(torch.int32)
         n_behind = self.n_behind + behind.to(torch.int32)
         carved_after = self._carved(n_in_frustum, n_behind) | self.swept
@@ -321,6 +331,7 @@ class ProxyPoints:
         self.n_in_frustum = n_in_frustum
         self.n_behind = n_behind
         self.ever_in_view |= in_frustum
+        self.occlusion_depth = torch.minimum(self.occlusion_depth, occlusion)
         self.view_hist.view(len(self), -1)[vote_index, vote_bin] = True
         surface_changed = torch.zeros_like(in_frustum)
         if candidates is not None:
@@ -355,7 +366,7 @@ class ProxyPoints:
         voting = in_frustum & (signed < self.view_band)
         vote_index = voting.nonzero().squeeze(1)
         vote_bin = view_direction_bins(-relative[vote_index])  # point → camera
-        return in_frustum, behind, vote_index, vote_bin
+        return in_frustum, behind, signed, vote_index, vote_bin
 
     def _surface_distances(self, points_world, skip: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Distances (capped at ``max_surface_distance``) from the proxies that may lie near the

@@ -40,6 +40,11 @@ class ServiceConfig(BaseModel):
         "no multicast, no shared memory), e.g. for TLS or access control; --listen/--connect still apply on top",
     )
     max_sessions: int = Field(default=64, ge=1, description="most sessions held at once")
+    occupancy_weights: list[str] = Field(
+        default_factory=list,
+        description="folder of extra learned-occupancy weights (*.pt, repeatable), searched before the shipped ones; "
+        "sessions name them with planner.occupancy_weights",
+    )
     log_level: str = Field(default="info", description="Python logging level (zenoh's own logs follow RUST_LOG)")
 
     @field_validator("planner")
@@ -72,7 +77,8 @@ def run_server(
 ) -> int:
     """Serve until ``stop`` is set; set ``ready`` once the liveliness token is declared. Returns 0."""
     stop = stop or threading.Event()
-    dispatcher = Dispatcher(config.planner, resolve_device(config.device), config.max_sessions)
+    dispatcher = Dispatcher(config.planner, resolve_device(config.device), config.max_sessions,
+                            weights_dirs=config.occupancy_weights)
     # Before the queryable exists: the first plan must not pay for compiling the renderer (about 15 s
     # on a fresh install, longer than a client's default timeout; cached on disk afterwards).
     t0 = time.perf_counter()

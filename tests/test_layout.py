@@ -15,6 +15,9 @@ ALLOWED = {
     "magician.client": {"magician.client", "magician.schemas"},
     "magician.service": {"magician.service", "magician.schemas"},
     "magician.simulator": {"magician.simulator", "magician.client", "magician.schemas"},
+    # Training drives in-process sessions of the core through simulated episodes; nothing imports it.
+    "magician.training": {"magician.training", "magician.service", "magician.simulator", "magician.client",
+                          "magician.schemas"},
 }
 """Top package -> the project packages its modules may import (docs/architecture.md)."""
 MAX_MODULE_LINES = 600

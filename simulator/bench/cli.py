@@ -16,6 +16,8 @@ import sys
 from pathlib import Path
 from typing import Optional, Sequence
 
+from magician.schemas import OCCUPANCY_MODELS
+
 from .config import (
     INDOOR_SCENES,
     OUTDOOR_SCENES,
@@ -50,6 +52,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--strategies", nargs="+", default=None, choices=STRATEGIES, help="strategies instead of the suite's")
     parser.add_argument("--starts", type=int, default=None, help="use start poses 0..N-1 (default: the suite's)")
     parser.add_argument("--steps", type=int, default=None, help="moves per episode (default: the suite's)")
+    parser.add_argument("--occupancy", default=None, choices=OCCUPANCY_MODELS,
+                        help="the planner's occupancy model for every run (default: the planner's, geometric); "
+                        "compare models side by side with --sweep occupancy=geometric,learned")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scenes, sessions and novel views (default: %(default)s)")
     parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
                         help="also run NAME at each value, others at the suite's settings (repeatable; see below)")
@@ -88,6 +93,8 @@ def suite_from_args(args) -> Suite:
         if args.steps < 1:
             raise BenchConfigError(f"--steps must be at least 1, got {args.steps}")
         changes["steps"] = args.steps
+    if args.occupancy is not None:
+        changes["planner"] = suite.planner.replace(occupancy=args.occupancy)
     return dataclasses.replace(suite, **changes)
 
 

@@ -10,8 +10,12 @@ from dataclasses import dataclass, field
 from magician.schemas import STRATEGY_NAMES, PlannerOptions, PlanParams
 from magician.schemas.messages import PLANNING_SCALE
 
-OUTDOOR_SCENES = ("castle", "fortress", "cathedral", "bridge", "lattice_tower", "amphitheatre", "statue")
-INDOOR_SCENES = ("indoor_simple", "indoor_normal", "indoor_hard", "indoor_insane")
+COMPOUND_SCENES = ("compound_courtyard", "compound_arcade", "compound_village")
+"""The hard tier's outdoor compounds (``scenes/procedural_compound.py``), flown over on an 8 m grid."""
+DRONE_INTERIOR_SCENES = ("hall", "church")
+"""The hard tier's drone interiors (``scenes/procedural_hall.py``): indoor scenes explored by a drone."""
+OUTDOOR_SCENES = ("castle", "fortress", "cathedral", "bridge", "lattice_tower", "amphitheatre", "statue", *COMPOUND_SCENES)
+INDOOR_SCENES = ("indoor_simple", "indoor_normal", "indoor_hard", "indoor_insane", *DRONE_INTERIOR_SCENES)
 STRATEGIES = STRATEGY_NAMES
 RESULTS_FILE = "results.jsonl"
 
@@ -39,14 +43,17 @@ class PlannerSettings:
     execute_steps: int = _PLAN.execute_steps
     planning_scale: float = PLANNING_SCALE
     proxy_density: float = PlannerOptions().proxy_density
+    occupancy: str = PlannerOptions().occupancy
+    discount: float = _PLAN.discount
 
     def __post_init__(self) -> None:
         # Validated once, here, with the wire contract's own limits.
         from pydantic import ValidationError
 
         try:
-            PlanParams(horizon=self.horizon, beam_width=self.beam_width, execute_steps=self.execute_steps)
-            PlannerOptions(proxy_density=self.proxy_density)
+            PlanParams(horizon=self.horizon, beam_width=self.beam_width, execute_steps=self.execute_steps,
+                       discount=self.discount)
+            PlannerOptions(proxy_density=self.proxy_density, occupancy=self.occupancy)
         except ValidationError as exc:
             raise BenchConfigError(f"invalid planner settings {self.as_dict()}: {exc.errors()[0]['msg']}") from None
         if not 0.0 < self.planning_scale <= 1.0:
@@ -59,7 +66,24 @@ class PlannerSettings:
         return {
             "horizon": int(self.horizon), "beam_width": int(self.beam_width), "execute_steps": int(self.execute_steps),
             "planning_scale": float(self.planning_scale), "proxy_density": float(self.proxy_density),
-        }
+            # Added later: spelt out only when not the default, so that the keys of runs recorded
+            # before these settings existed stay the keys of the same runs (the bench resumes them).
+        } | canonical_settings({"occupancy": self.occupancy, "discount": float(self.discount)})
+
+
+LATE_SETTINGS = {"occupancy": PlannerOptions().occupancy, "discount": _PLAN.discount}
+"""Settings added after runs were first recorded, with the value such rows ran at: a settings dict
+spells them out only when they differ from it (see ``PlannerSettings.as_dict``)."""
+
+
+def setting_of(settings: dict, name: str):
+    """``settings[name]``, or the value a row recorded without it ran at."""
+    return settings[name] if name in settings else LATE_SETTINGS[name]
+
+
+def canonical_settings(settings: dict) -> dict:
+    """``settings`` with the late settings left out where they have their default value."""
+    return {k: v for k, v in settings.items() if not (k in LATE_SETTINGS and v == LATE_SETTINGS[k])}
 
 
 @dataclass(frozen=True)
@@ -83,6 +107,9 @@ SWEEPS = {
         SweepParameter("planning_scale", float, ("magician", "greedy"),
                        "planning render resolution relative to the sensor's (default 0.125)"),
         SweepParameter("execute_steps", int, ("magician",), "moves executed per plan N_f (paper Fig. 8)"),
+        SweepParameter("occupancy", str, ("magician", "greedy", "frontier"),
+                       "occupancy model: geometric, shell_fill, learned (issue 11)"),
+        SweepParameter("discount", float, ("magician",), "discount gamma of the accumulated gain (0.7, 0.85, 1.0)"),
     )
 }
 
@@ -124,6 +151,19 @@ SUITES = {
         novel_views=5,
         novel_candidates=20,
     ),
+    "hard": Suite(
+        name="hard",
+        description="scenes greedy does not saturate: 3 outdoor compounds over 100 m across (compound_courtyard, "
+        "compound_arcade and open:compound_village, the village exported once as a non-watertight OBJ under the "
+        "cache folder and loaded like a user's mesh file, auto spec), 2 drone interiors (hall, church) and 2 "
+        "multi-room floors (indoor_hard, indoor_insane; planar robot), 3 starts, 100 steps, magician, greedy and "
+        "frontier at the planner's defaults, 15 x 100 novel views; about an hour on 2 cores",
+        scenes=("compound_courtyard", "compound_arcade", "open:compound_village", "hall", "church",
+                "indoor_hard", "indoor_insane"),
+        strategies=("magician", "greedy", "frontier"),
+        starts=3,
+        steps=100,
+    ),
 }
 
 
@@ -145,7 +185,8 @@ class Run:
         return run_key(scene.name, scene.hash, self.strategy, self.start, self.steps, self.seed, self.settings.as_dict())
 
     def label(self) -> str:
-        swept = "".join(f" {name}={value:g}" for name, value in self.sweep)
+        swept = "".join(f" {name}={value:g}" if isinstance(value, (int, float)) else f" {name}={value}"
+                        for name, value in self.sweep)
         return f"{self.scene}/{self.strategy}/start{self.start}{swept}"
 
 

@@ -1,0 +1,225 @@
+"""The occupancy seam (issue 11): the registry, the fixed output rules of every model, shell_fill's
+shell and columns, the incremental feature grid, weights files, training, and the choice per
+session over the wire."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from magician.client import InvalidArgument
+from magician.schemas import Box, Intrinsics, ObserveRequest, PlannerOptions, pose_from_angles
+from magician.service.gaussians import build_gaussians
+from magician.service.occupancy import (
+    OCCUPANCY_REGISTRY, DEFAULT_WEIGHTS, GeometricOccupancy, LearnedOccupancy, ObservedFrame, ShellFillOccupancy,
+    ShellFillParameters, WeightsError, create_occupancy, load_weights, save_weights, shared_weights,
+)
+from magician.service.occupancy.features import CHANNELS, FeatureGrid, point_features
+from magician.service.occupancy.learned import recorded_prediction
+from magician.service.occupancy.network import OccupancyUNet
+from magician.service.proxies import ProxyPoints
+from magician.simulator.sensor import DepthSensor
+
+K = Intrinsics.from_vertical_fov(64, 48)
+BOUNDS = Box(min=(-4.0, -8.0, 0.0), max=(14.0, 8.0, 10.0))
+RANGE = 30.0
+AUROC_FLOOR = 0.75
+"""Occluded-cell AUROC the shipped weights must reach on the fixed held-out snapshots."""
+
+
+def block_scene() -> trimesh.Trimesh:
+    """A 4 x 6 x 5 m block standing on a ground slab."""
+    block = trimesh.creation.box(extents=(4.0, 6.0, 5.0))
+    block.apply_translation((7.0, 0.0, 2.5))
+    ground = trimesh.creation.box(extents=(40.0, 40.0, 0.2))
+    ground.apply_translation((0.0, 0.0, -0.1))
+    return trimesh.util.concatenate([block, ground])
+
+
+def observe_frames(proxies: ProxyPoints, model, poses) -> None:
+    sensor = DepthSensor(block_scene(), K, max_range=RANGE)
+    for pose in poses:
+        update = proxies.integrate(sensor.render(pose), K, pose, RANGE)
+        swept = proxies.sweep(pose[:3, 3], pose[:3, 3], 0.5)
+        if model is not None:
+            model.observe(proxies, ObservedFrame(update, swept, pose))
+
+
+SIDE = pose_from_angles((0.0, 0.0, 2.5), 0.0, 0.0)  # level, looking at the block along +X
+ABOVE = pose_from_angles((2.0, 0.0, 9.0), math.radians(-50.0), 0.0)  # looking down at the roof
+
+
+@pytest.fixture(scope="module")
+def seen_block() -> ProxyPoints:
+    proxies = ProxyPoints.create(BOUNDS, 20_000, 0)
+    observe_frames(proxies, None, [SIDE, ABOVE])
+    return proxies
+
+
+def tiny_weights(path, version_offset: int = 0):
+    torch.manual_seed(0)
+    net = OccupancyUNet(len(CHANNELS), (4, 8, 8))
+    save_weights(path, net, temperature=1.0, predict_unseen=False)
+    if version_offset:
+        payload = torch.load(path, weights_only=True)
+        payload["metadata"]["feature_version"] += version_offset
+        torch.save(payload, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    weights = tiny_weights(tmp_path_factory.mktemp("w") / "tiny.pt")
+    return {"geometric": GeometricOccupancy(), "shell_fill": ShellFillOccupancy(),
+            "learned": LearnedOccupancy(load_weights(weights))}
+
+
+@pytest.mark.parametrize("name", ["geometric", "shell_fill", "learned"])
+def test_every_model_obeys_the_output_rules(seen_block, models, name):
+    occupancy = models[name].predict(seen_block)
+    assert occupancy.dtype == torch.float32 and occupancy.shape == (len(seen_block),)
+    assert float(occupancy.min()) >= 0.0 and float(occupancy.max()) <= 1.0
+    assert bool((occupancy[seen_block.carved] == 0).all())
+    never = (seen_block.n_in_frustum == 0) & ~seen_block.carved  # swept points are free even if unseen
+    assert bool(never.any()) and bool((occupancy[never] == 0.5).all())
+    gaussians = build_gaussians(seen_block, occupancy)
+    assert bool((gaussians.opacities > 0.5).all()) and torch.equal(gaussians.opacities, occupancy[gaussians.proxy_index])
+
+
+def test_registry_serves_every_model_name_and_unknown_weights_are_refused():
+    assert set(OCCUPANCY_REGISTRY) == {"geometric", "shell_fill", "learned"}
+    assert isinstance(create_occupancy(PlannerOptions(occupancy="shell_fill")), ShellFillOccupancy)
+    with pytest.raises(WeightsError, match="no occupancy weights named 'nope'"):
+        create_occupancy(PlannerOptions(occupancy="learned", occupancy_weights="nope"))
+
+
+def test_shell_fill_fills_the_shell_and_the_column_under_a_roof(seen_block):
+    p = ShellFillParameters(thickness_factor=1.0, p_shell=0.9, p_column=0.8, p_rest=0.3)
+    occupancy = ShellFillOccupancy(p).predict(seen_block)
+    pos = seen_block.positions
+    query = (seen_block.n_in_frustum > 0) & ~seen_block.carved
+    inside = (pos[:, 0] > 5.0) & (pos[:, 0] < 9.0) & (pos[:, 1].abs() < 3.0) & (pos[:, 2] > 0.3) & (pos[:, 2] < 5.0)
+    deep = inside & query & (seen_block.occlusion_depth > 1.0 * seen_block.spacing)
+    deep &= (pos[:, 0] > 6.0) & (pos[:, 0] < 8.0) & (pos[:, 1].abs() < 2.0)  # central columns: their roof is seen
+    assert bool(deep.any())
+    # Deep inside the block, under the roof seen from above: the column value.
+    assert bool((occupancy[deep] >= 0.8).all())
+    # The shell right behind the seen face.
+    shell = query & (seen_block.occlusion_depth <= seen_block.spacing)
+    assert bool(shell.any()) and torch.allclose(occupancy[shell], torch.tensor(0.9))
+    # Without the view from above there is no roof: the deep points fall back to p_rest.
+    side_only = ProxyPoints.create(BOUNDS, 20_000, 0)
+    observe_frames(side_only, None, [SIDE])
+    occ = ShellFillOccupancy(p).predict(side_only)
+    deep_side = inside & (side_only.n_in_frustum > 0) & ~side_only.carved & (side_only.occlusion_depth > 2 * side_only.spacing)
+    deep_side &= side_only.positions[:, 2] > 1.0  # above the ground's own columns
+    assert bool(deep_side.any()) and torch.allclose(occ[deep_side], torch.tensor(0.3))
+
+
+def test_occlusion_depth_is_the_least_depth_behind_the_surface(seen_block):
+    d = seen_block.occlusion_depth
+    behind = seen_block.n_behind > 0
+    assert bool(torch.isfinite(d[behind]).all()) and bool(torch.isinf(d[seen_block.n_behind == 0]).all())
+    # A point 3 m behind the block's front face (x = 5) seen only from the side lies ~3 m deep.
+    pos = seen_block.positions
+    row = behind & (pos[:, 1].abs() < 1.0) & (pos[:, 2] > 1.5) & (pos[:, 2] < 2.5) & (pos[:, 0] > 7.5) & (pos[:, 0] < 8.5)
+    assert bool(row.any()) and 1.5 < float(d[row].median()) < 4.5
+
+
+def test_hidden_gaussians_inside_a_filled_volume_are_dropped(seen_block):
+    full = ShellFillOccupancy(ShellFillParameters(thickness_factor=100.0, p_shell=0.9)).predict(seen_block)
+    gaussians = build_gaussians(seen_block, full, drop_hidden=True)
+    assert len(build_gaussians(seen_block, full)) == int((full > 0.5).sum())  # unless asked, every one stays
+    occupied = int((full > 0.5).sum())
+    assert 0 < len(gaussians) < occupied  # the interior of the block is gone, its skin stays
+
+
+def test_prediction_is_cached_until_a_frame_arrives_and_the_grid_stays_exact(tmp_path):
+    model = LearnedOccupancy(load_weights(tiny_weights(tmp_path / "t.pt")))
+    proxies = ProxyPoints.create(BOUNDS, 8_000, 1)
+    observe_frames(proxies, model, [SIDE])
+    first = model.predict(proxies)
+    assert model.predict(proxies) is first  # no frame since: the same tensor, no new run
+    observe_frames(proxies, model, [ABOVE, pose_from_angles((1.0, 3.0, 3.0), math.radians(-20.0), math.radians(-15.0))])
+    second = model.predict(proxies)
+    assert second is not first
+    assert torch.allclose(model._grid.rows, point_features(proxies))  # updated in place == recomputed
+    fresh = LearnedOccupancy(model.weights).predict(proxies)  # unbound proxies: computed from scratch
+    assert torch.allclose(second, fresh)
+
+
+def test_weights_round_trip_with_weights_only_and_a_wrong_version_is_refused(tmp_path, seen_block):
+    path = tiny_weights(tmp_path / "a.pt")
+    weights = load_weights(path)
+    volume = FeatureGrid(seen_block).volume()
+    torch.manual_seed(0)
+    reference = OccupancyUNet(len(CHANNELS), (4, 8, 8)).eval()
+    with torch.inference_mode():
+        expected = torch.sigmoid(reference(volume[None])[0])
+    got = LearnedOccupancy(weights).predict(seen_block).reshape(seen_block.lattice_shape)
+    query = ((seen_block.n_in_frustum > 0) & ~seen_block.carved).reshape(seen_block.lattice_shape)
+    assert torch.allclose(got[query], expected[query], atol=1e-6)
+    with pytest.raises(WeightsError, match="feature version 2"):
+        load_weights(tiny_weights(tmp_path / "b.pt", version_offset=1))
+    (tmp_path / "c.pt").write_bytes(b"not a torch file")
+    with pytest.raises(WeightsError, match="cannot read"):
+        load_weights(tmp_path / "c.pt")
+
+
+def test_shipped_weights_load_and_reproduce_the_recorded_prediction(seen_block):
+    weights = shared_weights(DEFAULT_WEIGHTS)
+    assert weights.metadata["feature_version"] == 1 and weights.metadata["channels"] == list(CHANNELS)
+    recorded = weights.metadata["recorded_prediction"]
+    assert np.allclose(recorded_prediction(weights), recorded, atol=1e-5)
+    occupancy = LearnedOccupancy(weights).predict(seen_block)
+    assert float(occupancy.min()) >= 0.0 and float(occupancy.max()) <= 1.0
+
+
+def test_a_tiny_training_run_lowers_the_loss():
+    from magician.training.dataset import to_sample
+    from magician.training.fit import TrainConfig, train_network
+    from magician.training.scenes import labelled_scene
+    from magician.training.snapshots import run_episode
+
+    t0 = time.perf_counter()
+    snapshots = run_episode(labelled_scene("statue", 1003, yaw=0.4, scale=0.9), "random", 0.25, 1003, steps=(0, 2, 4))
+    samples = [to_sample(s) for s in snapshots]
+    _, losses = train_network(samples, TrainConfig(steps=40, crop=16, widths=(8, 16, 16), lr=5e-3), progress=False)
+    assert np.mean(losses[-10:]) < np.mean(losses[:10])
+    print(f"tiny training: {time.perf_counter() - t0:.1f} s, loss {np.mean(losses[:10]):.3f} -> {np.mean(losses[-10:]):.3f}")
+
+
+@pytest.mark.parametrize("occupancy", ["shell_fill", "learned"])
+def test_the_model_is_chosen_per_session_over_the_wire(client, small_spec, frame, occupancy):
+    spec = small_spec(strategy="magician", planner=PlannerOptions(occupancy=occupancy))
+    with client.create_session(spec) as session:
+        session.observe(*frame(spec, 6.0))
+        plan = session.plan()
+        assert plan.status.value in ("ok", "explored") and len(plan.actions) > 0
+
+
+def test_unknown_weights_are_invalid_argument_over_the_wire(client, small_spec):
+    spec = small_spec(planner=PlannerOptions(occupancy="learned", occupancy_weights="missing_weights"))
+    with pytest.raises(InvalidArgument, match="no occupancy weights named 'missing_weights'"):
+        client.create_session(spec)
+
+
+def test_shipped_weights_beat_the_geometric_model_on_a_fixed_held_out_snapshot_set():
+    """A floor on what the shipped model must do on data it never saw: a short episode on the
+    held-out generator (benchmark seed 0)."""
+    from magician.training.quality import quality_table
+    from magician.training.scenes import HELD_OUT_KIND, labelled_scene
+    from magician.training.snapshots import run_episode
+
+    snapshots = run_episode(labelled_scene(HELD_OUT_KIND, 0), "random", 0.5, 0, steps=(2, 6))
+    table = quality_table(snapshots, {"geometric": GeometricOccupancy(),
+                                      "learned": LearnedOccupancy(shared_weights(DEFAULT_WEIGHTS))})
+    learned, geometric = table["learned"]["occluded"], table["geometric"]["occluded"]
+    print(f"occluded AUROC: learned {learned['auroc']:.3f}, geometric {geometric['auroc']:.3f}")
+    assert learned["n"] > 500
+    assert learned["auroc"] >= AUROC_FLOOR and learned["auroc"] > geometric["auroc"]

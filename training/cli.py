@@ -1,0 +1,268 @@
+"""``magician-train-occupancy``: generate snapshots, fit ``shell_fill``, train the U-Net, evaluate.
+
+Every stage is seeded and resumable: episodes already written are skipped, training continues
+from its checkpoint. ``all`` runs the whole recipe into one folder.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")  # one torch thread per process: shared cores thrash with more
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from dataclasses import asdict, dataclass  # noqa: E402
+from pathlib import Path  # noqa: E402
+from typing import Sequence  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+
+@dataclass(frozen=True)
+class EpisodePlan:
+    """One episode of the data: the scene (generator, seed, yaw, scale), the driver, the density."""
+
+    split: str
+    kind: str
+    seed: int
+    strategy: str
+    density: float
+    yaw: float
+    scale: float
+    steps: tuple[int, ...]
+
+    @property
+    def filename(self) -> str:
+        return f"{self.kind}_{self.seed}_{self.strategy}_{self.density:.2f}.npz"
+
+
+DRIVERS = ("random", "frontier", "greedy")
+
+
+def training_plan(seed: int, per_kind: int, val_per_kind: int) -> list[EpisodePlan]:
+    from .scenes import TRAINING_SEED_BASE, training_kinds
+    from .snapshots import TRAINING_STEPS
+
+    rng = np.random.default_rng(seed)
+    plans = []
+    for k, kind in enumerate(training_kinds()):
+        for i in range(per_kind + val_per_kind):
+            split = "train" if i < per_kind else "val"
+            indoor = kind.startswith("indoor")
+            plans.append(EpisodePlan(
+                split, kind, TRAINING_SEED_BASE + 100 * k + i, DRIVERS[(k + i) % len(DRIVERS)],
+                density=float(round(math.exp(rng.uniform(math.log(0.5), math.log(2.0))), 2)),
+                yaw=float(rng.uniform(0, 2 * math.pi)), scale=float(rng.uniform(0.9, 1.1) if indoor else rng.uniform(0.8, 1.25)),
+                steps=TRAINING_STEPS,
+            ))
+    return plans
+
+
+def evaluation_plan() -> list[EpisodePlan]:
+    """Benchmark-seed scenes (seed 0, as ``magician-bench`` builds them), greedy, density 1."""
+    from magician.simulator.scenes.library import PROCEDURAL_SCENES
+
+    from .snapshots import EVALUATION_STEPS
+
+    return [EpisodePlan("eval", kind, 0, "greedy", 1.0, 0.0, 1.0, EVALUATION_STEPS) for kind in PROCEDURAL_SCENES]
+
+
+def generate(plans: Sequence[EpisodePlan], out: Path, progress: bool = True, shard: tuple[int, int] = (0, 1)) -> None:
+    """Run the episodes of ``plans`` not yet on disk; ``shard`` (i, n) takes every n-th from the i-th,
+    so n processes can share the work (each episode is one file, written atomically)."""
+    from tqdm import tqdm
+
+    from magician.simulator.ground_truth import visible_surface
+
+    from .scenes import labelled_scene
+    from .snapshots import run_episode, save_snapshots
+
+    index, count = shard
+    todo = [p for k, p in enumerate(plans) if k % count == index and not (out / p.split / p.filename).is_file()]
+    # One episode of every generator before the second of any: a run stopped early still covers them all.
+    todo.sort(key=lambda p: p.seed % 100)
+    bar = tqdm(todo, desc="episodes", unit="episode", disable=not progress)
+    for plan in bar:
+        if (out / plan.split / plan.filename).is_file():  # another process did it meanwhile
+            continue
+        bar.set_postfix(scene=plan.kind, driver=plan.strategy)
+        (out / plan.split).mkdir(parents=True, exist_ok=True)
+        labelled = labelled_scene(plan.kind, plan.seed, plan.yaw, plan.scale)
+        gt = visible_surface(labelled.scene, progress=False) if plan.split == "eval" else None  # for the gain ranking
+        snapshots = run_episode(labelled, plan.strategy, plan.density, plan.seed, steps=plan.steps, gt_points=gt)
+        for s in snapshots:
+            s.meta.update(yaw=plan.yaw, scale=plan.scale, split=plan.split)
+        save_snapshots(out / plan.split / plan.filename, snapshots)
+
+
+def load_split(out: Path, split: str):
+    from .snapshots import load_snapshots
+
+    files = sorted((out / split).glob("*.npz"))
+    if not files:
+        raise SystemExit(f"magician-train-occupancy: no snapshots in {out / split}; run the 'data' stage first")
+    return [s for f in files for s in load_snapshots(f)]
+
+
+def stage_fit_shell(out: Path) -> dict:
+    from .fit import fit_shell_fill
+
+    parameters, sweep = fit_shell_fill(load_split(out, "train"))
+    result = {"parameters": asdict(parameters), "sweep": sweep}
+    (out / "shell_fill.json").write_text(json.dumps(result, indent=1))
+    print(f"shell_fill: {asdict(parameters)}")
+    return result
+
+
+def stage_train(out: Path, steps: int, seed: int, progress: bool, crop: int = 24) -> Path:
+    import torch
+
+    from .dataset import samples_of
+    from .fit import TrainConfig, fit_temperature, train_network, write_weights
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    train = samples_of(load_split(out, "train"))
+    val = samples_of(load_split(out, "val"))
+    config = TrainConfig(steps=steps, seed=seed, crop=crop)
+    net, losses = train_network(train, config, checkpoint=out / "checkpoint.pt", progress=progress)
+    temperature, bias = fit_temperature(net, val)
+    path = out / "weights.pt"
+    write_weights(path, net, temperature, bias, {
+        "train_steps": steps, "crop": crop, "seed": seed, "train_samples": len(train), "val_samples": len(val),
+        "final_loss": float(np.mean(losses[-100:])), "lattice": "jittered proxy lattice, C order (x, y, z)"})
+    print(f"trained {steps} steps in {time.perf_counter() - t0:.0f} s: loss {losses[0]:.3f} -> "
+          f"{np.mean(losses[-100:]):.3f}; temperature {temperature:.3f}, bias {bias:.3f}; wrote {path}")
+    return path
+
+
+def evaluation_models(out: Path, weights: Path | None) -> dict:
+    """geometric, shell_fill (fitted constants when OUT/shell_fill.json exists) and learned (when
+    weights exist)."""
+    from magician.service.occupancy import GeometricOccupancy, LearnedOccupancy, ShellFillOccupancy, ShellFillParameters
+    from magician.service.occupancy import load_weights
+
+    models = {"geometric": GeometricOccupancy()}
+    fitted = out / "shell_fill.json"
+    models["shell_fill"] = ShellFillOccupancy(
+        ShellFillParameters(**json.loads(fitted.read_text())["parameters"]) if fitted.is_file() else None)
+    weights = weights or (out / "weights.pt" if (out / "weights.pt").is_file() else None)
+    if weights is not None:
+        models["learned"] = LearnedOccupancy(load_weights(weights))
+    return models
+
+
+def stage_evaluate(out: Path, weights: Path | None) -> dict:
+    from .quality import quality_markdown, quality_table
+
+    table = quality_table(load_split(out, "eval"), evaluation_models(out, weights))
+    (out / "quality.json").write_text(json.dumps(table, indent=1))
+    text = quality_markdown(table)
+    (out / "quality.md").write_text(text + "\n")
+    print(text)
+    return table
+
+
+def stage_rank(out: Path, weights: Path | None) -> dict:
+    from magician.simulator.ground_truth import visible_surface
+
+    from .gain_ranking import gain_ranking, ranking_markdown
+    from .scenes import labelled_scene
+
+    snapshots = [s for s in load_split(out, "eval") if "covered" in s.state]
+    scenes = {}
+    for s in snapshots:
+        if s.meta["scene"] not in scenes:
+            labelled = labelled_scene(s.meta["kind"], 0)
+            scenes[s.meta["scene"]] = (labelled, visible_surface(labelled.scene, progress=False))
+    table = gain_ranking(snapshots, scenes, evaluation_models(out, weights))
+    (out / "ranking.json").write_text(json.dumps(table, indent=1))
+    text = ranking_markdown(table)
+    (out / "ranking.md").write_text(text + "\n")
+    print(text)
+    return table
+
+
+def ship(weights: Path, name: str) -> Path:
+    """Copy ``weights`` into the package as ``name`` with its prediction on the reference volume."""
+    import torch
+
+    from magician.service.occupancy.learned import SHIPPED_WEIGHTS_DIR, load_weights, recorded_prediction
+
+    payload = torch.load(weights, weights_only=True)
+    payload["metadata"]["recorded_prediction"] = recorded_prediction(load_weights(weights))
+    target = SHIPPED_WEIGHTS_DIR / f"{name}.pt"
+    torch.save(payload, target)
+    print(f"shipped {weights} as {target} ({target.stat().st_size / 1e6:.1f} MB)")
+    return target
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="magician-train-occupancy",
+        description="Train the learned occupancy of the MAGICIAN planner on procedural scenes (CPU, one torch "
+        "thread), fit the shell_fill baseline, and score every model on benchmark-seed snapshots.",
+        epilog="Stages: data (episodes -> OUT/{train,val,eval}/*.npz), fit-shell (OUT/shell_fill.json), train "
+        "(OUT/checkpoint.pt, OUT/weights.pt), evaluate (OUT/quality.{json,md}), rank (gain ranking of the first-step "
+        "candidates, OUT/ranking.{json,md}); 'all' runs them in order. "
+        "'ship' copies OUT/weights.pt into the package as --name, with its prediction on a fixed input.",
+    )
+    parser.add_argument("stage", choices=("data", "fit-shell", "train", "evaluate", "rank", "all", "ship"))
+    parser.add_argument("--name", default="unet_v1", help="ship stage: the weights' name in the package (default unet_v1)")
+    parser.add_argument("--out", type=Path, required=True, help="working folder of the run")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the episode plan and of training (default 0)")
+    parser.add_argument("--episodes-per-kind", type=int, default=3, help="training episodes per generator (default 3)")
+    parser.add_argument("--val-per-kind", type=int, default=1, help="validation episodes per generator (default 1)")
+    parser.add_argument("--steps", type=int, default=2500, help="optimiser steps (default 2500)")
+    parser.add_argument("--crop", type=int, default=24, help="edge of the random training crops, cells (default 24)")
+    parser.add_argument("--weights", type=Path, help="weights file to evaluate (default OUT/weights.pt)")
+    parser.add_argument("--shard", default="0/1", metavar="I/N",
+                        help="data stage: run every N-th episode from the I-th, to share the work between N processes")
+    parser.add_argument("--split", nargs="+", choices=("train", "val", "eval"), default=None,
+                        help="data stage: only the episodes of these splits (default: all)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    out, progress = args.out, not args.no_progress
+    out.mkdir(parents=True, exist_ok=True)
+    times = {}
+    t0 = time.perf_counter()
+    if args.stage in ("data", "all"):
+        index, count = (int(v) for v in args.shard.split("/"))
+        plans = training_plan(args.seed, args.episodes_per_kind, args.val_per_kind) + evaluation_plan()
+        plans = [p for p in plans if args.split is None or p.split in args.split]
+        generate(plans, out, progress, shard=(index, count))
+        times["data"] = time.perf_counter() - t0
+    if args.stage in ("fit-shell", "all"):
+        t = time.perf_counter()
+        stage_fit_shell(out)
+        times["fit-shell"] = time.perf_counter() - t
+    if args.stage in ("train", "all"):
+        t = time.perf_counter()
+        stage_train(out, args.steps, args.seed, progress, args.crop)
+        times["train"] = time.perf_counter() - t
+    if args.stage in ("evaluate", "all"):
+        t = time.perf_counter()
+        stage_evaluate(out, args.weights)
+        times["evaluate"] = time.perf_counter() - t
+    if args.stage in ("rank", "all"):
+        t = time.perf_counter()
+        stage_rank(out, args.weights)
+        times["rank"] = time.perf_counter() - t
+    if args.stage == "ship":
+        ship(args.weights or out / "weights.pt", args.name)
+    times["total"] = time.perf_counter() - t0
+    (out / f"times_{args.stage}.json").write_text(json.dumps(times, indent=1))
+    print("stage times: " + ", ".join(f"{k} {v:.0f} s" for k, v in times.items()), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,81 @@
+"""Snapshots as training tensors: the feature volume, the labels and the query mask, with the
+lattice symmetries as augmentation."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+
+from magician.service.occupancy.features import CHANNELS, point_features
+
+from .snapshots import Snapshot
+
+VX, VY = CHANNELS.index("view_x"), CHANNELS.index("view_y")
+
+
+@dataclass
+class Sample:
+    """One snapshot as volumes over its lattice (float16 features to keep hundreds in memory)."""
+
+    features: torch.Tensor  # [C, X, Y, Z] float16
+    labels: torch.Tensor  # [X, Y, Z] bool
+    query: torch.Tensor  # [X, Y, Z] bool
+    meta: dict
+
+
+def to_sample(snapshot: Snapshot) -> Sample:
+    proxies = snapshot.proxies()
+    shape = proxies.lattice_shape
+    features = point_features(proxies).t().reshape(len(CHANNELS), *shape)
+    query = ((proxies.n_in_frustum > 0) & ~proxies.carved).reshape(shape)
+    labels = torch.as_tensor(snapshot.labels).reshape(shape)
+    return Sample(features.to(torch.float16), labels, query, snapshot.meta)
+
+
+def augment(features: torch.Tensor, labels: torch.Tensor, query: torch.Tensor, rng: np.random.Generator):
+    """A random element of the lattice's 8 symmetries about Z (swap X and Y, flip X, flip Y), with
+    the view-direction channels transformed to match: the 90-degree rotations and mirrors."""
+    if rng.random() < 0.5:  # transpose X <-> Y: the direction's x and y swap
+        features, labels, query = features.transpose(1, 2), labels.transpose(0, 1), query.transpose(0, 1)
+        features = features[[VY if c == VX else VX if c == VY else c for c in range(features.shape[0])]]
+    for axis, channel in ((0, VX), (1, VY)):
+        if rng.random() < 0.5:
+            features, labels, query = features.flip(axis + 1), labels.flip(axis), query.flip(axis)
+            features = features.clone()
+            features[channel] = -features[channel]
+    return features, labels, query
+
+
+def random_crop(sample: Sample, size: int, rng: np.random.Generator):
+    """A crop of at most ``size`` cells a side that holds query cells (when any exist)."""
+    f, y, q = sample.features, sample.labels, sample.query
+    shape = np.array(y.shape)
+    edge = np.minimum(shape, size)
+    cells = q.nonzero()
+    if len(cells):
+        centre = cells[int(rng.integers(len(cells)))].numpy()
+        low = np.clip(centre - edge // 2, 0, shape - edge)
+    else:
+        low = np.array([int(rng.integers(0, s - e + 1)) for s, e in zip(shape, edge)])
+    sl = tuple(slice(int(a), int(a + e)) for a, e in zip(low, edge))
+    return f[(slice(None), *sl)].float(), y[sl], q[sl]
+
+
+def balanced_bce(logits: torch.Tensor, labels: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+    """Masked binary cross-entropy over the query cells, positives and negatives weighted equally."""
+    mask = query.float()
+    target = labels.float()
+    n = mask.sum().clamp_min(1.0)
+    pos = (target * mask).sum()
+    w_pos = 0.5 * n / pos.clamp_min(1.0)
+    w_neg = 0.5 * n / (n - pos).clamp_min(1.0)
+    weight = mask * torch.where(target > 0, w_pos, w_neg)
+    loss = torch.nn.functional.binary_cross_entropy_with_logits(logits, target, weight=weight, reduction="sum")
+    return loss / n
+
+
+def samples_of(snapshots: Sequence[Snapshot]) -> list[Sample]:
+    return [to_sample(s) for s in snapshots]

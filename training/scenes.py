@@ -1,0 +1,91 @@
+"""The scenes the occupancy model learns from: procedural generators on training seeds, with a
+random yaw and scale, and their exact occupancy labels.
+
+Benchmark scenes are generated from seed 0; training seeds start at ``TRAINING_SEED_BASE`` so the
+two never share a scene. One generator kind is held out entirely (``HELD_OUT_KIND``), and every
+mesh file stays out of training, so a win measured on them is generalisation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from magician.simulator.scenes.library import PROCEDURAL_SCENES
+from magician.simulator.scenes.mesh import Scene, mesh_hash
+from magician.simulator.scenes.spec import auto_spec
+
+TRAINING_SEED_BASE = 1000
+HELD_OUT_KIND = "cathedral"
+"""The generator no training episode sees (the domain-shift check)."""
+LABEL_BAND_FACTOR = 0.5 * math.sqrt(3.0)
+"""A proxy within this many spacings of the true surface is occupied (thin walls become closed sheets)."""
+
+
+@dataclass
+class LabelledScene:
+    """A scene with its exact occupancy: ``contains(points) | near the surface``."""
+
+    scene: Scene
+    kind: str
+    seed: int
+    contains: Callable[[np.ndarray], np.ndarray]
+    surface: cKDTree  # dense samples of the true surface
+
+    def labels(self, positions: np.ndarray, spacing: float) -> np.ndarray:
+        """[P] bool occupancy of world points [P, 3] at proxy ``spacing`` metres."""
+        positions = np.asarray(positions, dtype=np.float64)
+        inside = self.contains(positions)
+        distance, _ = self.surface.query(positions, distance_upper_bound=LABEL_BAND_FACTOR * spacing)
+        return inside | np.isfinite(distance)
+
+
+def _similarity(yaw: float, scale: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    T = np.eye(4)
+    T[:3, :3] = scale * np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return T
+
+
+def labelled_scene(kind: str, seed: int, yaw: float = 0.0, scale: float = 1.0, surface_step: float = 0.25) -> LabelledScene:
+    """Generator ``kind`` on ``seed``, turned by ``yaw`` radians about Z and scaled by ``scale``.
+
+    Args:
+        kind: a key of ``PROCEDURAL_SCENES``.
+        seed: the generator's seed.
+        yaw: rotation about world Z, radians.
+        scale: isotropic scale factor.
+        surface_step: metres between surface samples (before scaling) of the distance labels.
+    """
+    parts = PROCEDURAL_SCENES[kind](seed)
+    T = _similarity(yaw, scale)
+    T_inv = np.linalg.inv(T)
+    mesh = parts.mesh.copy()
+    mesh.apply_transform(T)
+    metadata = dict(parts.mesh.metadata)
+    mesh.metadata.update(metadata)
+    name = f"{kind}_s{seed}"
+    if metadata.get("robot") == "planar":
+        height = metadata.get("camera_height")
+        spec = auto_spec(mesh, name, seed=seed, robot="planar", camera_height=None if height is None else height * scale)
+    else:
+        spec = auto_spec(mesh, name, seed=seed)
+    count = int(min(2_000_000, max(50_000, mesh.area / (surface_step * scale) ** 2)))
+    samples, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+
+    def contains(points: np.ndarray) -> np.ndarray:
+        local = points @ T_inv[:3, :3].T + T_inv[:3, 3]
+        return parts.contains(local)
+
+    scene = Scene(name=name, mesh=mesh, spec=spec, hash=mesh_hash(mesh))
+    return LabelledScene(scene, kind, seed, contains, cKDTree(samples))
+
+
+def training_kinds() -> list[str]:
+    """Every procedural generator but the held-out one."""
+    return [kind for kind in PROCEDURAL_SCENES if kind != HELD_OUT_KIND]
