@@ -7,7 +7,7 @@ import logging
 import sys
 from pathlib import Path
 
-from magician.schemas import DEFAULT_ENDPOINT, STRATEGY_NAMES
+from magician.schemas import DEFAULT_ENDPOINT, OCCUPANCY_MODELS, STRATEGY_NAMES
 from magician.schemas.keys import check_name
 
 log = logging.getLogger("magician.simulator")
@@ -32,6 +32,9 @@ def add_episode_arguments(parser: argparse.ArgumentParser, steps: int) -> None:
     parser.add_argument("--horizon", type=int, default=None, help="plan look-ahead N_d (default: the planner's)")
     parser.add_argument("--beam-width", type=int, default=None, help="beam width N_b (default: the planner's)")
     parser.add_argument("--execute-steps", type=int, default=None, help="moves executed per plan N_f (default: 1)")
+    parser.add_argument("--occupancy", default=None, choices=OCCUPANCY_MODELS,
+                        help="occupancy model of the session: geometric (thin shell), shell_fill (thick shell and "
+                        "columns) or learned (the shipped 3-D U-Net) (default: the planner's, geometric)")
     parser.add_argument("--plan-timeout", type=float, default=120.0, help="seconds to wait for one plan (default: %(default)s)")
     parser.add_argument("--pose-noise", type=float, nargs=2, default=(0.0, 0.0), metavar=("METRES", "DEGREES"),
                         help="Gaussian noise on the poses the planner receives: translation sigma per axis and "
@@ -106,7 +109,7 @@ def episode_config(args):
     return EpisodeConfig(steps=args.steps, start=args.start, strategy=args.strategy, seed=args.seed,
                          horizon=args.horizon, beam_width=args.beam_width, execute_steps=args.execute_steps,
                          plan_timeout=args.plan_timeout, pose_noise_m=args.pose_noise[0],
-                         pose_noise_deg=args.pose_noise[1])
+                         pose_noise_deg=args.pose_noise[1], occupancy=args.occupancy)
 
 
 def write_outputs(result, scene, out: str | Path) -> tuple[Path, Path]:

@@ -28,8 +28,9 @@ from magician.simulator.sensor import DepthSensor
 K = Intrinsics.from_vertical_fov(64, 48)
 BOUNDS = Box(min=(-4.0, -8.0, 0.0), max=(14.0, 8.0, 10.0))
 RANGE = 30.0
-AUROC_FLOOR = 0.75
-"""Occluded-cell AUROC the shipped weights must reach on the fixed held-out snapshots."""
+AUROC_FLOOR = 0.85
+"""Occluded-cell AUROC the shipped weights must reach on the fixed held-out snapshots (unet_v1: 0.942,
+geometric 0.857)."""
 
 
 def block_scene() -> trimesh.Trimesh:
