@@ -18,6 +18,8 @@ NAMES = sorted(PROCEDURAL_SCENES)
 NEW_NAMES = [name for name in NAMES if name != "castle"]
 INDOOR = [name for name in NAMES if name.startswith("indoor_")]
 OUTDOOR = [name for name in NAMES if name not in INDOOR]
+DRONE_INTERIORS = ["hall", "church"]  # indoor, explored by a drone: their own tests are in tests/test_hard_tier.py
+OUTDOOR = [name for name in OUTDOOR if name not in DRONE_INTERIORS]
 
 # (min, max) of the horizontal extents and of the height, metres, ground or floor slab included
 SIZES = {
@@ -30,6 +32,11 @@ SIZES = {
     "statue": ((20.0, 50.0), (20.0, 45.0)),
     **{name: ((8.0, 50.0), (2.8, 3.7)) for name in INDOOR},
 }
+SIZES.update({  # the hard tier: compounds over 100 m across, halls tens of metres inside
+    **{name: ((110.0, 140.0), (15.0, 50.0)) for name in ("compound_courtyard", "compound_arcade", "compound_village")},
+    "hall": ((35.0, 80.0), (18.0, 30.0)),
+    "church": ((28.0, 75.0), (20.0, 35.0)),
+})
 MAX_TRIANGLES = 20_000
 ROBOT_RADIUS = 0.25  # metres: the planar robot's footprint in the reachability test
 

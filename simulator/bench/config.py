@@ -153,14 +153,16 @@ SUITES = {
     ),
     "hard": Suite(
         name="hard",
-        description="scenes greedy does not saturate: 3 outdoor compounds over 100 m across (compound_courtyard, "
-        "compound_arcade and open:compound_village, the village exported once as a non-watertight OBJ under the "
-        "cache folder and loaded like a user's mesh file, auto spec), 2 drone interiors (hall, church) and 2 "
-        "multi-room floors (indoor_hard, indoor_insane; planar robot), 3 starts, 100 steps, magician, greedy and "
-        "frontier at the planner's defaults, 15 x 100 novel views; about an hour on 2 cores",
+        description="scenes greedy does not saturate: 3 outdoor compounds over 100 m across (compound_courtyard and "
+        "compound_arcade flown over on an 8 m grid with a 35 m sensor; open:compound_village, the village written "
+        "once as a non-watertight OBJ under the cache folder and loaded like a user's mesh file, with its auto "
+        "spec), 2 drone interiors (hall, church: a grid inside, a 25 m sensor) and 2 multi-room floors "
+        "(indoor_hard, indoor_insane; planar robot), 3 starts, 100 steps, magician, greedy and random at the "
+        "planner's defaults (not frontier: its search over the compounds' 48k-pose grids takes ~6 s a step), "
+        "15 x 100 novel views; under an hour on 2 cores",
         scenes=("compound_courtyard", "compound_arcade", "open:compound_village", "hall", "church",
                 "indoor_hard", "indoor_insane"),
-        strategies=("magician", "greedy", "frontier"),
+        strategies=("magician", "greedy", "random"),
         starts=3,
         steps=100,
     ),

@@ -303,10 +303,47 @@ def auto_spec(
         raise ValueError(f"robot must be 'drone' or 'planar', got {robot!r}")
     bounds = _scene_bounds(mesh)
     camera_box = _camera_box(bounds)
-    nx, ny, nz = _grid_sizes(camera_box.extent)
-    epsilon = float(np.mean(bounds.extent)) / 100.0
     sensor_range = float(max(camera_box.extent[0], camera_box.extent[1]))
+    return _drone_spec(mesh, name, bounds, camera_box, _grid_sizes(camera_box.extent), sensor_range, seed, clearance)
 
+
+def flight_spec(
+    mesh: trimesh.Trimesh, name: str, flight_box: Box, spacing: float, seed: int = 0,
+    sensor_range: Optional[float] = None, clearance: float = DRONE_CLEARANCE,
+) -> SceneSpec:
+    """A drone spec whose grid spans a box the scene gives, rather than one round its mesh.
+
+    :func:`auto_spec` puts ten cells across a box round the bounding box with a sensor that sees
+    the whole scene from anywhere: right for a landmark to circle, wrong for the two scenes that
+    give a ``flight_box`` instead. Inside a closed hall that box lies within the walls (from
+    outside the drone would see only the roof); over a 120 m compound it covers the site with
+    cells small enough to look along a lane or under an arcade. A ``sensor_range`` shorter than
+    the scene makes the drone fly through it rather than take it in from its start. Positions in
+    pillars, galleries or solid filling are not free, so no start is drawn there.
+
+    Args:
+        flight_box: the box the camera centre may occupy; the grid has cells of about ``spacing``.
+        sensor_range: metres; default the bounds' larger horizontal side (the far wall in range).
+
+    The bounds, epsilon, voxel size and the five starts are as for :func:`auto_spec`.
+    """
+    if spacing <= 0:
+        raise ValueError(f"spacing must be positive, got {spacing}")
+    n = tuple(int(max(1, round(e / spacing))) for e in flight_box.extent)
+    bounds = _scene_bounds(mesh)
+    if sensor_range is None:
+        sensor_range = float(max(bounds.extent[0], bounds.extent[1]))
+    return _drone_spec(mesh, name, bounds, flight_box, n, float(sensor_range), seed, clearance)
+
+
+def _drone_spec(
+    mesh: trimesh.Trimesh, name: str, bounds: Box, camera_box: Box, grid: tuple[int, int, int], sensor_range: float,
+    seed: int, clearance: float,
+) -> SceneSpec:
+    """A drone spec on ``grid`` cells over ``camera_box``: epsilon = mean extent of the bounds /
+    100, voxel = epsilon / 2, five starts sampled from ``seed`` (see ``_sample_starts``)."""
+    nx, ny, nz = grid
+    epsilon = float(np.mean(bounds.extent)) / 100.0
     caster = RayCaster(mesh)
     safety = Robot(mesh, clearance=clearance, caster=caster)
     sensor = DepthSensor(mesh, DEFAULT_SENSOR_INTRINSICS, max_range=sensor_range, caster=caster)
