@@ -231,8 +231,11 @@ def test_an_interrupt_keeps_the_finished_runs_and_stops_the_daemon(tmp_path, cac
     process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     planner = f"bench-{process.pid}"
     deadline = time.monotonic() + 180
-    while time.monotonic() < deadline and not (out / "results.jsonl").exists():
-        time.sleep(0.5)  # the random run finishes first; the magician run is then under way
+    # The random run finishes first and the report is rewritten; then the magician run is under way.
+    # Signalling before the report is written lost the signal on a loaded CI machine (the process
+    # finished both runs with code 0), so the test waits for the report too.
+    while time.monotonic() < deadline and not ((out / "results.jsonl").exists() and (out / "index.md").exists()):
+        time.sleep(0.5)
     assert (out / "results.jsonl").exists(), "no run finished in time"
     assert _processes_with(f"--planner {planner}"), "the bench's daemon is not running"
     process.send_signal(signum)
