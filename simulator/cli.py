@@ -115,9 +115,16 @@ def episode_config(args):
 def write_outputs(result, scene, out: str | Path) -> tuple[Path, Path]:
     from .plots import plot_episode
 
+    import dataclasses
+
+    from .metrics import episode_metrics
+
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    result.save(out / "result.json")
+    # The motion metrics go into the file as the bench puts them into its rows (under "extra").
+    motion = episode_metrics(result.poses, result.actions, result.coverage, result.plan_statuses, result.plan_times_s,
+                             max_move_length=scene.spec.action_space().max_move_length)
+    dataclasses.replace(result, extra={**result.extra, **motion}).save(out / "result.json")
     spec = scene.spec
     png = plot_episode(result, scene.mesh, out / "episode.png", bounds=spec.bounds,
                        camera_box=spec.planar.area if spec.robot == "planar" else spec.camera_box)

@@ -119,6 +119,10 @@ def test_sim_run_on_a_y_up_mesh_file_that_is_not_watertight(daemon, tmp_path, ca
     assert np.asarray(result["poses"]).shape == (5, 4, 4)
     # Z-up after conversion: every camera is above the ground.
     assert min(p[2][3] for p in result["poses"]) > 0
+    # The motion metrics are in the file too, consistent with its poses.
+    centres = np.asarray(result["poses"])[:, :3, 3]
+    assert result["extra"]["path_length_m"] == pytest.approx(np.linalg.norm(np.diff(centres, axis=0), axis=1).sum())
+    assert 0.0 <= result["extra"]["rotation_fraction"] <= 1.0
     assert (out / "episode.png").stat().st_size > 10_000
 
 
