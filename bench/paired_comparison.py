@@ -52,7 +52,16 @@ def parse_side(text: str) -> dict[str, str]:
 def paired(rows: list[dict], a: dict, b: dict, metric: str) -> list[tuple[str, int, float, float]]:
     """(scene, start, A's value, B's value) for every run both sides have."""
     def index(filters):
-        return {(r["scene"], r["start"], r["seed"]): r for r in rows if not r.get("error") and matches(r, filters)}
+        found: dict[tuple, dict] = {}
+        for r in rows:
+            if r.get("error") or not matches(r, filters):
+                continue
+            key = (r["scene"], r["start"], r["seed"])
+            if key in found:
+                raise SystemExit(f"paired_comparison: {filters} matches more than one run of {key[0]} start {key[1]} "
+                                 "(other settings differ): add a filter, e.g. occupancy=geometric")
+            found[key] = r
+        return found
 
     side_a, side_b = index(a), index(b)
     return [(k[0], k[1], float(side_a[k][metric]), float(side_b[k][metric])) for k in sorted(side_a.keys() & side_b.keys())]
