@@ -13,7 +13,7 @@ import torch
 import trimesh
 
 from magician.client import InvalidArgument
-from magician.schemas import Box, Intrinsics, ObserveRequest, PlannerOptions, pose_from_angles
+from magician.schemas import Box, Intrinsics, PlannerOptions, pose_from_angles
 from magician.service.gaussians import build_gaussians
 from magician.service.occupancy import (
     OCCUPANCY_REGISTRY, DEFAULT_WEIGHTS, GeometricOccupancy, LearnedOccupancy, ObservedFrame, ShellFillOccupancy,

@@ -9,6 +9,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
+from magician.service.occupancy.base import seen_uncarved
 from magician.service.occupancy.features import CHANNELS, point_features
 
 from .snapshots import Snapshot
@@ -30,7 +31,7 @@ def to_sample(snapshot: Snapshot) -> Sample:
     proxies = snapshot.proxies()
     shape = proxies.lattice_shape
     features = point_features(proxies).t().reshape(len(CHANNELS), *shape)
-    query = ((proxies.n_in_frustum > 0) & ~proxies.carved).reshape(shape)
+    query = seen_uncarved(proxies).reshape(shape)
     labels = torch.as_tensor(snapshot.labels).reshape(shape)
     return Sample(features.to(torch.float16), labels, query, snapshot.meta)
 

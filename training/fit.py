@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -13,7 +12,8 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from magician.service.occupancy import ShellFillOccupancy, ShellFillParameters, save_weights
+from magician.service.occupancy import ShellFillParameters, save_weights
+from magician.service.occupancy.base import seen_uncarved
 from magician.service.occupancy.features import CHANNELS
 from magician.service.occupancy.network import OccupancyUNet
 from magician.service.occupancy.shell_fill import under_a_roof
@@ -110,7 +110,7 @@ def fit_temperature(net: OccupancyUNet, samples: Sequence[Sample]) -> tuple[floa
         return loss
 
     optimizer.step(closure)
-    return float(log_t.exp()), float(bias)
+    return float(log_t.detach().exp()), float(bias.detach())
 
 
 def fit_shell_fill(snapshots: Sequence[Snapshot], factors: Sequence[float] = (0.5, 1, 1.5, 2, 3, 4, 6, 8)):
@@ -120,7 +120,7 @@ def fit_shell_fill(snapshots: Sequence[Snapshot], factors: Sequence[float] = (0.
     groups = []
     for snapshot in snapshots:
         proxies = snapshot.proxies()
-        query = ((proxies.n_in_frustum > 0) & ~proxies.carved).numpy()
+        query = seen_uncarved(proxies).numpy()
         occlusion = (proxies.occlusion_depth / proxies.spacing).numpy()[query]
         column = under_a_roof(proxies).numpy()[query]
         groups.append((occlusion, column, snapshot.labels[query]))
@@ -143,10 +143,3 @@ def fit_shell_fill(snapshots: Sequence[Snapshot], factors: Sequence[float] = (0.
 def write_weights(path: Path, net: OccupancyUNet, temperature: float, bias: float, info: dict) -> None:
     save_weights(path, net, temperature, predict_unseen=False, extra={"bias": bias, **info})
 
-
-def shell_model(parameters: ShellFillParameters) -> ShellFillOccupancy:
-    return ShellFillOccupancy(parameters)
-
-
-def elapsed_text(seconds: float) -> str:
-    return time.strftime("%H:%M:%S", time.gmtime(seconds))

@@ -51,8 +51,8 @@ def true_gains(sensor: DepthSensor, poses: np.ndarray, gt_tree: cKDTree, covered
     return np.asarray(gains)
 
 
-def rendered_gains(snapshot: Snapshot, model: OccupancyModel, scene, poses: np.ndarray) -> np.ndarray:
-    proxies = snapshot.proxies()
+def rendered_gains(proxies, model: OccupancyModel, scene, poses: np.ndarray) -> np.ndarray:
+    """The planner's G(c) of each of ``poses`` on ``model``'s Imagined Gaussians of ``proxies``."""
     gaussians = build_gaussians(proxies, model.predict(proxies), drop_hidden=model.drops_hidden)
     camera = DEFAULT_SENSOR_INTRINSICS.scaled(PLANNING_SCALE)  # the simulator's sensor, as the planner sees it
     effects = render_effects(gaussians, poses, camera, depth_threshold(scene.spec.bounds), scene.spec.sensor_range)
@@ -78,8 +78,9 @@ def gain_ranking(snapshots: Sequence[Snapshot], scenes: Mapping[str, tuple[Label
                            depth_threshold(labelled.scene.spec.bounds))
         if np.ptp(truth) == 0:
             continue
+        proxies = snapshot.proxies()  # once per snapshot, shared by the models
         for model_name, model in models.items():
-            rendered = rendered_gains(snapshot, model, labelled.scene, poses)
+            rendered = rendered_gains(proxies, model, labelled.scene, poses)
             rho = 0.0 if np.ptp(rendered) == 0 else float(spearmanr(rendered, truth).statistic)
             per_model[model_name].append((rho, bool(truth[int(np.argmax(rendered))] == truth.max())))
     return {name: {"spearman": float(np.mean([r for r, _ in rows])) if rows else float("nan"),

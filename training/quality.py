@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from magician.service.occupancy import OccupancyModel
+from magician.service.occupancy.base import seen_uncarved
 
 from .metrics import scores
 from .snapshots import Snapshot
@@ -31,7 +32,7 @@ class OracleOccupancy:
 
 def band_masks(proxies) -> dict[str, np.ndarray]:
     seen = (proxies.n_in_frustum > 0).numpy()
-    query = seen & ~proxies.carved.numpy()
+    query = seen_uncarved(proxies).numpy()
     observed = proxies.observed.numpy()
     return {"all": query, "observed": query & observed, "occluded": query & ~observed, "never_seen": ~seen}
 

@@ -57,11 +57,6 @@ class Snapshot:
                                                                         VIEW_AZIMUTH_BINS).to(device)
         return proxies
 
-    def query(self) -> np.ndarray:
-        """[P] bool: the points a model is judged on: seen, not carved, not swept."""
-        proxies = self.proxies()
-        return (proxies.n_in_frustum > 0).numpy() & ~proxies.carved.numpy()
-
 
 def capture(proxies: ProxyPoints, labels: np.ndarray, meta: dict, count: int, seed: int) -> Snapshot:
     state = {name: getattr(proxies, name).cpu().numpy().copy() for name in _STATE}

@@ -50,6 +50,12 @@ class OccupancyModel(Protocol):
     def reset(self) -> None: ...
 
 
+def seen_uncarved(proxies: ProxyPoints) -> torch.Tensor:
+    """[P] bool: the points a model predicts (and is judged on): in view at least once, not carved,
+    not swept. Every other point's occupancy is fixed by :func:`apply_rules`."""
+    return (proxies.n_in_frustum > 0) & ~proxies.carved
+
+
 def apply_rules(raw: torch.Tensor, proxies: ProxyPoints, predict_unseen: bool = False) -> torch.Tensor:
     """The rules every model obeys, whatever ``raw`` [P] says: carved or swept points are free (0);
     points never in view keep the prior 0.5 (so they give no Gaussian) unless ``predict_unseen``;

@@ -45,7 +45,7 @@ def point_features(proxies: ProxyPoints, index: torch.Tensor | None = None) -> t
     n_in = proxies.n_in_frustum[sel]
     n_behind = proxies.n_behind[sel]
     seen = n_in > 0
-    carved = proxies._carved(n_in, n_behind) | proxies.swept[sel]
+    carved = proxies.carved[sel]
     hist = proxies.view_hist[sel].flatten(1).to(torch.float32)
     n_bins = hist.sum(1, keepdim=True)
     direction = hist @ bin_directions(proxies.device) / n_bins.clamp_min(1.0)
