@@ -18,6 +18,8 @@ from typing import Optional, Sequence
 import numpy as np
 from scipy.spatial import cKDTree
 
+from magician.schemas import PlanStatus
+
 
 class CoverageTracker:
     """Incremental coverage of a fixed ground-truth point set.
@@ -100,7 +102,7 @@ TRANSLATION_TOL_M = 1e-6
 """A step whose camera centre moved at most this far did not translate (float noise of the poses)."""
 ROTATION_TOL_RAD = 1e-6
 """A step whose camera turned by at most this angle did not rotate."""
-ESCAPE_STATUS = "escape"
+ESCAPE_STATUS = PlanStatus.ESCAPE.value
 """The plan status of a plan that leads the robot out of a dead end (counted, not judged)."""
 
 MOVE, ROTATE, REFUSED, HOLD, STILL = "move", "rotate", "refused", "hold", "still"
