@@ -9,13 +9,25 @@ sent; replies are validated into the reply models.
 ...     with client.create_session(spec) as session:
 ...         session.observe(depth, pose)
 ...         plan = session.plan(timeout=60.0)
+
+A session is a capability: ``create_session`` returns its secret token (``session.token``), which
+every call to it carries; keep it to attach again later (``client.session(id, token)``).
+
+Calls that are safe to repeat are retried while the planner is unavailable (restarting, or its
+link lost), for up to ``retry_s`` seconds with backoff: ``observe`` by its ``(session, seq)``, ``plan``
+by a request id the SDK generates, the read-only calls, ``reset`` and ``close``. A planner
+restarted on the same ``--state-dir`` has the session back, so an episode goes on as if nothing had
+happened.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 import os
 import threading
+import time
+import uuid
 from typing import Any, Sequence, TypeVar
 
 import numpy as np
@@ -25,6 +37,8 @@ from pydantic import BaseModel, ValidationError
 from magician.schemas import (
     DEFAULT_ENDPOINT,
     ENCODING,
+    CancelReply,
+    CancelRequest,
     CloseReply,
     CloseRequest,
     CreateSessionReply,
@@ -36,6 +50,8 @@ from magician.schemas import (
     Intrinsics,
     ListSessionsReply,
     ListSessionsRequest,
+    MetricsReply,
+    MetricsRequest,
     MoveReport,
     ObserveReply,
     ObserveRequest,
@@ -43,6 +59,8 @@ from magician.schemas import (
     PlanResult,
     ResetReply,
     ResetRequest,
+    SchemaReply,
+    SchemaRequest,
     SessionInfo,
     SessionSpec,
     StateReply,
@@ -58,9 +76,15 @@ from magician.schemas import (
 from magician.schemas.codec import CodecError
 from magician.schemas.keys import check_name
 
+from .trust import PlannerOwners, alive_selector
 from .errors import InvalidArgument, PlannerError, PlannerTimeout, PlannerUnavailable, SessionNotFound, error_from_body
 
 R = TypeVar("R", bound=BaseModel)
+
+log = logging.getLogger("magician.client")
+
+RETRY_BACKOFF_S = (0.25, 0.5, 1.0, 2.0)
+"""Pauses between retries of a call while the planner is unavailable; the last one repeats."""
 
 
 def default_zenoh_config(connect: str | Sequence[str], mode: str = "peer") -> zenoh.Config:
@@ -80,6 +104,14 @@ def default_zenoh_config(connect: str | Sequence[str], mode: str = "peer") -> ze
     return zenoh.Config.from_json5(json.dumps(config))
 
 
+def _endpoints(config: zenoh.Config) -> str:
+    """The connect endpoints a config names (a user's file may name others than ``connect``)."""
+    try:
+        return ", ".join(json.loads(config.get_json("connect/endpoints"))) or "no endpoint"
+    except (zenoh.ZError, ValueError, TypeError):
+        return "the config's endpoints"
+
+
 class PlannerClient:
     """Connection to one planner daemon (by name) over Zenoh.
 
@@ -90,6 +122,8 @@ class PlannerClient:
         mode: Zenoh mode, ``peer`` (listens on loopback only) or ``client`` (does not listen).
         zenoh_config: a Zenoh JSON5 config file (or a ``zenoh.Config``) that replaces the defaults
             entirely; ``connect`` and ``mode`` are then ignored.
+        retry_s: how long a call that is safe to repeat keeps retrying while the planner is
+            unavailable (no reply, or ``unavailable``), seconds; 0 turns retries off.
     """
 
     def __init__(
@@ -99,9 +133,12 @@ class PlannerClient:
         timeout: float = 10.0,
         mode: str = "peer",
         zenoh_config: str | os.PathLike | zenoh.Config | None = None,
+        retry_s: float = 30.0,
     ):
         self.planner = check_name(planner)
         self.timeout = float(timeout)
+        self.retry_s = float(retry_s)
+        self._tokens: dict[str, str] = {}  # session id -> token, of the sessions this client opened or attached
         self.connect = connect
         if isinstance(zenoh_config, zenoh.Config):
             config = zenoh_config
@@ -112,12 +149,12 @@ class PlannerClient:
         try:
             self._zenoh = zenoh.open(config)
         except zenoh.ZError as exc:  # client mode with nobody listening
-            raise PlannerUnavailable(f"cannot reach a Zenoh peer at {connect}: {exc}") from exc
+            raise PlannerUnavailable(f"cannot reach a Zenoh peer at {_endpoints(config)}: {exc}") from exc
         self._closed = False
-        self._alive_tokens: set[str] = set()
+        self._owners = PlannerOwners(self.planner)  # who may answer: the owners of the planner's tokens
         self._ready = threading.Event()
         try:
-            self._liveliness = self._zenoh.liveliness().declare_subscriber(alive_key(self.planner), history=True)
+            self._liveliness = self._zenoh.liveliness().declare_subscriber(alive_selector(self.planner), history=True)
         except BaseException:
             self._zenoh.close()
             raise
@@ -137,12 +174,8 @@ class PlannerClient:
 
     def _watch_liveliness(self) -> None:
         for sample in self._liveliness:  # ends when the subscriber or the session goes
-            key = str(sample.key_expr)
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive_tokens.add(key)
-            else:
-                self._alive_tokens.discard(key)
-            (self._ready.set if self._alive_tokens else self._ready.clear)()
+            self._owners.update(sample)  # warns when two nodes claim the planner name
+            (self._ready.set if self._owners.ready else self._ready.clear)()
 
     def wait_until_ready(self, timeout: float = 30.0) -> None:
         """Block until the planner announces itself; raise :class:`PlannerUnavailable` after ``timeout`` s."""
@@ -173,20 +206,35 @@ class PlannerClient:
     def health(self, timeout: float | None = None) -> HealthReply:
         return self._call("health", HealthRequest(), HealthReply, timeout=timeout)
 
+    def metrics(self, timeout: float | None = None) -> MetricsReply:
+        """Load and budgets of the planner (queued requests and bytes, sessions, memory)."""
+        return self._call("metrics", MetricsRequest(), MetricsReply, timeout=timeout)
+
+    def schema(self, timeout: float | None = None) -> dict[str, Any]:
+        """JSON Schema of every procedure's request and reply, as the planner serves them."""
+        return self._call("schema", SchemaRequest(), SchemaReply, timeout=timeout).schemas
+
     def create_session(self, spec: SessionSpec, session_id: str | None = None, timeout: float | None = None) -> "Session":
-        """Open a session; ``session_id`` is generated by the planner unless given."""
+        """Open a session; ``session_id`` is generated by the planner unless given. Not retried
+        (a lost reply would leave a session nobody holds the token of)."""
         request = _request(CreateSessionRequest, "create_session", spec=spec, session_id=session_id)
         reply = self._call("create_session", request, CreateSessionReply, timeout=timeout)
-        return Session(self, reply.session_id, reply.spec)
+        self._tokens[reply.session_id] = reply.token
+        return Session(self, reply.session_id, reply.spec, reply.token)
 
     def list_sessions(self, timeout: float | None = None) -> list[SessionInfo]:
-        return self._call("list_sessions", ListSessionsRequest(), ListSessionsReply, timeout=timeout).sessions
+        """The open sessions this client holds the token of (the planner shows no others)."""
+        request = _request(ListSessionsRequest, "list_sessions", tokens=list(self._tokens.values()))
+        return self._call("list_sessions", request, ListSessionsReply, timeout=timeout).sessions
 
-    def session(self, session_id: str, timeout: float | None = None) -> "Session":
-        """Attach to an existing session (e.g. after a client restart); raises :class:`SessionNotFound`."""
-        state = self._call("state", StateRequest(), StateReply, session_id=session_id, timeout=timeout)
+    def session(self, session_id: str, token: str, timeout: float | None = None) -> "Session":
+        """Attach to an existing session (e.g. after a client restart) with its token; raises
+        :class:`SessionNotFound` or :class:`PermissionDenied`."""
+        request = _request(StateRequest, "state", token=token)
+        state = self._call("state", request, StateReply, session_id=session_id, timeout=timeout, retry=True)
+        self._tokens[session_id] = token
         next_seq = 0 if state.last_seq is None else state.last_seq + 1
-        return Session(self, session_id, state.spec, next_seq=next_seq)
+        return Session(self, session_id, state.spec, token, next_seq=next_seq)
 
     # ------------------------------------------------------------------ transport
 
@@ -197,6 +245,36 @@ class PlannerClient:
         reply_model: type[R],
         session_id: str | None = None,
         timeout: float | None = None,
+        retry: bool = False,
+    ) -> R:
+        """One call; with ``retry`` it is repeated while the planner is unavailable, for up to
+        ``retry_s`` seconds (waiting for its liveliness token between tries), then the last
+        :class:`PlannerUnavailable` is raised."""
+        if not retry or self.retry_s <= 0:
+            return self._query(procedure, request, reply_model, session_id, timeout)
+        give_up = time.monotonic() + self.retry_s
+        for attempt in range(1_000_000):
+            try:
+                return self._query(procedure, request, reply_model, session_id, timeout)
+            except PlannerUnavailable as exc:
+                left = give_up - time.monotonic()
+                if left <= 0:
+                    raise PlannerUnavailable(
+                        f"{exc.message} (gave up after {attempt + 1} tries over {self.retry_s:g} s)",
+                        code=exc.code, details=exc.details,
+                    ) from None
+                log.info("%s: planner unavailable (%s); retrying", procedure, exc.message)
+                time.sleep(min(RETRY_BACKOFF_S[min(attempt, len(RETRY_BACKOFF_S) - 1)], left))
+                self._ready.wait(max(0.0, give_up - time.monotonic()))
+        raise AssertionError("unreachable")
+
+    def _query(
+        self,
+        procedure: str,
+        request: BaseModel,
+        reply_model: type[R],
+        session_id: str | None,
+        timeout: float | None,
     ) -> R:
         """One query, with the three failure shapes of Zenoh mapped to exceptions: no reply at all
         (:class:`PlannerUnavailable`), ``b"Timeout"`` (:class:`PlannerTimeout`), an error body."""
@@ -205,7 +283,12 @@ class PlannerClient:
         else:
             key = session_key(self.planner, session_id, procedure)
         timeout = self.timeout if timeout is None else float(timeout)
-        for reply in self._zenoh.get(key, payload=pack(request), encoding=ENCODING, timeout=timeout):
+        # Every queryable is asked and every reply kept (the default consolidation keeps one per key,
+        # often a stranger's); then only the planner's are taken.
+        for reply in self._zenoh.get(key, payload=pack(request), encoding=ENCODING, timeout=timeout,
+                                     target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE):
+            if not self._owners.accepts(reply):  # a stranger's reply; logged once per replier id
+                continue
             if reply.ok is not None:
                 return _reply(reply_model, reply.ok.payload.to_bytes(), procedure)
             raw = reply.err.payload.to_bytes()
@@ -221,10 +304,12 @@ class PlannerClient:
 class Session:
     """One exploration session on the planner. Use it as a context manager to close it on exit."""
 
-    def __init__(self, client: PlannerClient, session_id: str, spec: SessionSpec, next_seq: int = 0):
+    def __init__(self, client: PlannerClient, session_id: str, spec: SessionSpec, token: str, next_seq: int = 0):
         self.client = client
         self.id = session_id
         self.spec = spec
+        self.token = token
+        """the session's secret; every call carries it, and ``client.session(id, token)`` attaches with it"""
         self.next_seq = next_seq
         """seq given to the next frame sent without one. Every call consumes one, so a frame that
         timed out is never confused with the next; to retry a frame, pass its seq explicitly."""
@@ -232,8 +317,8 @@ class Session:
     def __repr__(self) -> str:
         return f"Session({self.id!r}, strategy={self.spec.strategy!r})"
 
-    def _call(self, procedure: str, request: BaseModel, reply_model: type[R], timeout: float | None) -> R:
-        return self.client._call(procedure, request, reply_model, session_id=self.id, timeout=timeout)
+    def _call(self, procedure: str, request: BaseModel, reply_model: type[R], timeout: float | None, retry: bool = True) -> R:
+        return self.client._call(procedure, request, reply_model, session_id=self.id, timeout=timeout, retry=retry)
 
     def observe(
         self,
@@ -262,7 +347,7 @@ class Session:
         self.next_seq = max(self.next_seq, seq + 1)
         request = _request(
             ObserveRequest, "observe",
-            seq=seq, depth=depth, pose=np.asarray(pose, dtype=np.float64),
+            token=self.token, seq=seq, depth=depth, pose=np.asarray(pose, dtype=np.float64),
             depth_scale=depth_scale, intrinsics=intrinsics, timestamp=timestamp, last_move=last_move,
         )
         try:
@@ -273,9 +358,11 @@ class Session:
 
     def plan(self, timeout: float | None = None, **overrides: Any) -> PlanResult:
         """Ask for a trajectory from the current pose; ``overrides``: any :class:`PlanParams` field
-        (beam_width, horizon, execute_steps, discount, explored_fraction, trap_steps) for this call, and
-        return_beams."""
-        request = _request(PlanRequest, "plan", **overrides)
+        (beam_width, horizon, execute_steps, discount, explored_fraction, deadline_s, trap_steps) for
+        this call, and return_beams. A ``request_id`` is generated unless given: a retry of this call
+        (after a lost reply or a planner restart) gets the same plan, not a second one."""
+        overrides.setdefault("request_id", uuid.uuid4().hex)
+        request = _request(PlanRequest, "plan", token=self.token, **overrides)
         try:
             self.spec.params.merged(**request.overrides())  # as the planner will
         except ValidationError as exc:
@@ -283,17 +370,25 @@ class Session:
         return self._call("plan", request, PlanResult, timeout)
 
     def state(self, include_points: bool = False, timeout: float | None = None, max_points: int | None = None) -> StateReply:
-        fields: dict[str, Any] = {"include_points": include_points}
+        fields: dict[str, Any] = {"include_points": include_points, "token": self.token}
         if max_points is not None:
             fields["max_points"] = max_points
         return self._call("state", _request(StateRequest, "state", **fields), StateReply, timeout)
 
     def reset(self, timeout: float | None = None) -> ResetReply:
         """Forget every frame and plan of the session (the spec stays)."""
-        return self._call("reset", ResetRequest(), ResetReply, timeout)
+        return self._call("reset", ResetRequest(token=self.token), ResetReply, timeout)
 
     def close(self, timeout: float | None = None) -> CloseReply:
-        return self._call("close", CloseRequest(), CloseReply, timeout)
+        reply = self._call("close", CloseRequest(token=self.token), CloseReply, timeout)
+        self.client._tokens.pop(self.id, None)
+        return reply
+
+    def cancel(self, timeout: float | None = None) -> int:
+        """Stop the session's plan in flight (it replies with status ``cancelled`` and its best
+        trajectory so far) and drop its queued requests (they raise :class:`Cancelled`); returns
+        how many were stopped. Safe from another thread while ``plan`` waits."""
+        return self._call("cancel", CancelRequest(token=self.token), CancelReply, timeout, retry=False).cancelled
 
     def __enter__(self) -> "Session":
         return self

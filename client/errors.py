@@ -50,6 +50,14 @@ class ResourceExhausted(PlannerError):
     """A size limit was exceeded (image too large, too many sessions)."""
 
 
+class PermissionDenied(PlannerError):
+    """The call did not carry the session's token (the secret ``create_session`` returned)."""
+
+
+class Cancelled(PlannerError):
+    """A ``cancel`` call on the session dropped the request before it ran."""
+
+
 class Unimplemented(PlannerError):
     """Unknown procedure or strategy."""
 
@@ -59,8 +67,10 @@ _BY_CODE: dict[ErrorCode, type[PlannerError]] = {
     ErrorCode.NOT_FOUND: SessionNotFound,
     ErrorCode.FAILED_PRECONDITION: FailedPrecondition,
     ErrorCode.RESOURCE_EXHAUSTED: ResourceExhausted,
+    ErrorCode.PERMISSION_DENIED: PermissionDenied,
     ErrorCode.UNIMPLEMENTED: Unimplemented,
     ErrorCode.UNAVAILABLE: PlannerUnavailable,
+    ErrorCode.CANCELLED: Cancelled,
 }
 
 

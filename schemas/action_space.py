@@ -12,13 +12,22 @@ from typing import Annotated, Any, ClassVar, Hashable, Literal, Union
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from .geometry import Box, angles_from_pose, pose_from_angles
+from .codec import WIRE_CONFIG
+from .geometry import MAX_COORDINATE, Box, Coordinate, angles_from_pose, pose_from_angles
 
 GridIndex = tuple[int, int, int, int, int]
 """(ix, iy, iz, i_elevation, i_azimuth) in a :class:`DroneGridSpace`."""
 
 PlanarState = tuple[float, float, float]
 """(x, y, yaw) of a :class:`PlanarSpace` robot; yaw is the heading about +Z from +X, radians."""
+
+MAX_ACTION_STATES = 1_000_000
+"""Most states (poses) an action space may have. Measured on one CPU core with ~200 frontier points,
+frontier's breadth-first search costs 100-130 us and ~1 kB per state it visits (20,000 states: 2 s,
++63 MB; 200,000: 17 s, +376 MB; 1,000,000: 131 s, +1.0 GB): a space of 1e6 states is as much as one
+plan could ever sweep, which is why the search stops after ``service.frontier.MAX_BFS_STATES``, and
+a finer space only makes every search see less of it. The paper's grids have 30,000 poses
+(15 x 5 x 8 positions x 50 orientations); a 1000^3 grid would have 5e10."""
 
 
 class RobotSpace(BaseModel):
@@ -29,7 +38,33 @@ class RobotSpace(BaseModel):
     are hashable through :meth:`state_key`.
     """
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(**WIRE_CONFIG, frozen=True)
+
+    @model_validator(mode="after")
+    def _bounded_state_count(self) -> "RobotSpace":
+        n = self.n_states
+        if n is not None and n > MAX_ACTION_STATES:
+            raise ValueError(f"the action space has {n:,} states ({self.state_count_explained}), more than "
+                             f"the limit of {MAX_ACTION_STATES:,}: use a coarser grid or longer moves")
+        return self
+
+    # A space that travels on the wire (a member of ActionSpace) also defines the next three: the
+    # session spec checks its size and its reach from them. The search and the frontier need none.
+
+    @property
+    def n_states(self) -> int | None:
+        """How many distinct states (poses) the space has, bounded by :data:`MAX_ACTION_STATES`;
+        ``None``: not counted (a space used in-process only)."""
+        return None
+
+    @property
+    def state_count_explained(self) -> str:
+        """How :attr:`n_states` is made up, for messages (e.g. "10 x 10 x 4 positions x 50 orientations")."""
+        return f"{self.n_states} states"
+
+    def camera_span(self) -> tuple[np.ndarray, np.ndarray]:
+        """([3], [3]): the lowest and highest corner of the region the camera centre may occupy, metres."""
+        raise NotImplementedError
 
     def pose(self, state: Any) -> np.ndarray:
         """Camera-to-world 4x4 pose of ``state``."""
@@ -99,7 +134,18 @@ class DroneGridSpace(RobotSpace):
 
     @property
     def n_poses(self) -> int:
-        return int(np.prod(self.shape))
+        return math.prod(self.shape)
+
+    @property
+    def n_states(self) -> int:
+        return self.n_poses
+
+    @property
+    def state_count_explained(self) -> str:
+        return f"{self.nx} x {self.ny} x {self.nz} positions x {self.n_elevation * self.n_azimuth} orientations"
+
+    def camera_span(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.asarray(self.camera_box.min), np.asarray(self.camera_box.max)
 
     @property
     def step(self) -> np.ndarray:
@@ -184,12 +230,45 @@ class PlanarSpace(RobotSpace):
 
     kind: Literal["planar"] = "planar"
     area: Box = Field(description="region the camera centre may occupy; its z range is ignored")
-    camera_height: float = Field(default=1.2, allow_inf_nan=False, description="camera z, metres")
+    camera_height: Coordinate = Field(default=1.2, description="camera z, metres")
     pitch_deg: float = Field(default=0.0, gt=-90.0, lt=90.0, description="camera elevation, degrees")
-    step: float = Field(default=0.5, gt=0.0, description="forward move, metres")
+    step: float = Field(default=0.5, gt=0.0, le=MAX_COORDINATE,
+                        description="forward move, metres; at most the diagonal of the area")
     turn_deg: float = Field(default=30.0, gt=0.0, le=180.0, description="turn angle, degrees")
 
     MOVES: ClassVar[tuple[str, ...]] = ("forward", "turn_left", "turn_right")
+
+    @model_validator(mode="after")
+    def _step_fits_the_area(self) -> "PlanarSpace":
+        diagonal = float(np.hypot(*self.area.extent[:2]))
+        if self.step > diagonal:
+            raise ValueError(f"step {self.step:g} m is longer than the diagonal of the area ({diagonal:g} m): "
+                             "no forward move could stay inside it")
+        return self
+
+    @property
+    def n_headings(self) -> int:
+        """Headings a robot reaches by turning: 360 / turn_deg, rounded up."""
+        return max(1, math.ceil(360.0 / self.turn_deg - 1e-9))
+
+    @property
+    def n_positions(self) -> int:
+        """Positions of a lattice of ``step`` over the area (the states are continuous; this counts those
+        the forward moves can tell apart)."""
+        nx, ny = (int(e // self.step) + 1 for e in self.area.extent[:2])
+        return nx * ny
+
+    @property
+    def n_states(self) -> int:
+        return self.n_positions * self.n_headings
+
+    @property
+    def state_count_explained(self) -> str:
+        return f"{self.n_positions:,} positions {self.step:g} m apart x {self.n_headings} headings"
+
+    def camera_span(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.area.min, self.area.max
+        return np.array([lo[0], lo[1], self.camera_height]), np.array([hi[0], hi[1], self.camera_height])
 
     def pose(self, state: PlanarState) -> np.ndarray:
         x, y, yaw = state

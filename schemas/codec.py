@@ -3,6 +3,9 @@
 An array travels as ``{"dtype": "float32", "shape": [256, 456], "data": <bytes>}``: little-endian,
 C order. Only the dtypes in :data:`ALLOWED_DTYPES` are accepted, and the byte count must match the
 shape exactly, so a decoder never allocates more than it was sent.
+
+:data:`WIRE_CONFIG` is how every wire model validates what this codec delivers: strictly, in the
+types msgpack itself carries.
 """
 
 from __future__ import annotations
@@ -13,7 +16,53 @@ from typing import Any
 
 import msgpack
 import numpy as np
-from pydantic import BaseModel
+from pydantic import BaseModel, ConfigDict
+
+WIRE_CONFIG = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+"""Validation rules shared by every wire model (requests, replies and what they hold):
+
+- No coercion between types: an int field takes an int only (not ``"7"``, ``7.0`` or ``true``), a
+  bool field ``true`` or ``false`` only (not ``1`` or ``"yes"``), a str field a str only (not bytes),
+  a float field a number only (not ``"0.5"`` or ``true``). Ints ARE floats: msgpack and JSON
+  writers send ``1`` for ``1.0``. Python-side, numpy float scalars count as floats; numpy integer
+  scalars do not count as ints (``int(n)`` them: msgpack never delivers one).
+- NaN and +-inf are refused in every float field ("a finite number"); arrays have their own rules
+  (a depth image may hold NaN and +inf for "no return").
+- What msgpack has no type for is accepted in the form msgpack gives it: a list for a tuple field
+  (``Box`` corners), the value string for an enum field (``PlanStatus``), a map for a nested model,
+  a ``{dtype, shape, data}`` map (or nested lists of numbers) for an array field. Those fields say
+  so with ``Field(strict=False)`` on the container only: their items stay strict.
+- An array keeps the dtype it was sent with; a field that needs one dtype refuses the others
+  (a pose is float64: a float32 one is refused, not widened).
+- Unknown fields are refused (a misspelt option is an error, not a silent default).
+"""
+
+WIRE_TYPE_ERRORS = frozenset({
+    "int_type", "float_type", "bool_type", "string_type", "bytes_type", "list_type", "tuple_type", "dict_type",
+    "model_type", "model_attributes_type", "is_instance_of", "enum", "literal_error", "finite_number",
+    "union_tag_invalid", "none_required",
+})
+"""Pydantic error types about the kind of value sent (a strict type refused it), not its size: their
+messages say what was sent (:func:`describe_wire_value`)."""
+
+
+def describe_wire_value(value: Any) -> str:
+    """A short description of a refused value for an error message: its type and, for a scalar, the
+    value ("str '7'", "float nan", "a map")."""
+    if value is None:
+        return "null"
+    if isinstance(value, (bool, int, float)):
+        return f"{type(value).__name__} {value!r}"
+    if isinstance(value, str):
+        return f"str {value[:40]!r}" + ("..." if len(value) > 40 else "")
+    if isinstance(value, (bytes, bytearray, memoryview)):
+        return f"{len(value)} bytes"
+    if isinstance(value, dict):
+        return "a map"
+    if isinstance(value, (list, tuple)):
+        return f"a list of {len(value)}"
+    return type(value).__name__
+
 
 ALLOWED_DTYPES = ("bool", "uint8", "uint16", "int32", "int64", "float32", "float64")
 MAX_NDIM = 8

@@ -19,11 +19,17 @@ class ErrorCode(str, Enum):
     """The request is well formed but the session is not in a state to answer it (plan before any
     observe, protocol version mismatch)."""
     RESOURCE_EXHAUSTED = "resource_exhausted"
-    """A size limit was exceeded (image too large, too many sessions)."""
+    """A limit was exceeded: an image or a payload too large, too many sessions, the memory budget,
+    too many requests or bytes queued. Retrying later may succeed for the queue bounds."""
+    PERMISSION_DENIED = "permission_denied"
+    """The session exists but the request did not carry its token (the secret ``create_session``
+    returned), or carried another."""
     UNIMPLEMENTED = "unimplemented"
     """Unknown procedure or unknown strategy."""
     UNAVAILABLE = "unavailable"
     """The planner cannot serve now (shutting down); retrying later may succeed."""
+    CANCELLED = "cancelled"
+    """A ``cancel`` call on the session dropped the request before it ran (not to be retried)."""
     INTERNAL = "internal"
     """A bug in the planner. The session was left as it was before the request."""
 

@@ -11,40 +11,92 @@ import math
 from typing import Annotated, Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler, model_validator
+from pydantic import BaseModel, ConfigDict, Field, GetCoreSchemaHandler, GetJsonSchemaHandler, model_validator
+from pydantic.json_schema import JsonSchemaValue
 from pydantic_core import core_schema
 
-from .codec import CodecError, decode_array, is_encoded_array
+from .codec import ALLOWED_DTYPES, MAX_NDIM, WIRE_CONFIG, CodecError, decode_array, is_encoded_array
 
 RIGIDITY_TOLERANCE = 1e-4
 
+MAX_COORDINATE = 1e5
+"""Largest |coordinate| of a world point the protocol accepts (box corners, camera heights, pose
+translations), metres. The planner keeps its map and proxies in float32, which resolves 8 mm at
+100 km; farther out it would quantise the scene, and at 1e38 overflow. Use a local frame."""
+
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE)]
+"""A world coordinate, metres: finite, within +-:data:`MAX_COORDINATE`."""
+
+Vector3 = Annotated[tuple[Coordinate, Coordinate, Coordinate], Field(strict=False)]
+"""Three world coordinates; a list on the wire (msgpack has no tuple), numbers only."""
+
+
+def _array_from_lists(value: list | tuple) -> np.ndarray:
+    """Nested lists of numbers as an array (int64 or float64); refuse ragged lists, strings, bools."""
+    try:
+        array = np.asarray(value)
+    except ValueError:
+        raise ValueError("nested lists must be rectangular (every row the same length)") from None
+    if array.dtype == object:
+        raise ValueError("nested lists must be rectangular and hold numbers only")
+    if array.dtype.kind not in "iuf":
+        what = {"b": "booleans", "U": "strings", "S": "bytes"}.get(array.dtype.kind, f"{array.dtype} values")
+        raise ValueError(f"nested lists must hold numbers only, got {what}")
+    if array.ndim > MAX_NDIM:
+        raise ValueError(f"nested lists may be at most {MAX_NDIM} deep, got {array.ndim}")
+    return array
+
+
+def _to_array(value: Any) -> np.ndarray:
+    if isinstance(value, np.ndarray):
+        return value
+    if is_encoded_array(value):
+        try:
+            return decode_array(value)
+        except CodecError as exc:
+            raise ValueError(str(exc)) from None
+    if isinstance(value, (list, tuple)):
+        return _array_from_lists(value)
+    raise ValueError(f"expected an array ({{dtype, shape, data}} map or nested lists of numbers), got {type(value).__name__}")
+
+
+ENCODED_ARRAY_SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "title": "EncodedArray",
+    "description": "a numpy array: little-endian bytes in C order; len(data) = prod(shape) * itemsize(dtype)",
+    "properties": {
+        "dtype": {"type": "string", "enum": list(ALLOWED_DTYPES)},
+        "shape": {"type": "array", "items": {"type": "integer", "minimum": 0}, "maxItems": MAX_NDIM},
+        "data": {"type": "string", "format": "binary", "description": "msgpack bin (raw bytes, not base64)"},
+    },
+    "required": ["dtype", "shape", "data"],
+    "additionalProperties": False,
+}
+"""JSON Schema of an array on the wire (the :mod:`~magician.schemas.codec` map)."""
+
 
 class _NDArrayAnnotation:
-    """Pydantic adapter: accept an ndarray, an encoded ``{dtype, shape, data}`` map or nested lists."""
+    """Pydantic adapter: accept an ndarray, an encoded ``{dtype, shape, data}`` map or nested lists
+    of numbers; the dtype is kept as sent (the field's model checks it)."""
+
+    @classmethod
+    def _validate(cls, value: Any) -> np.ndarray:
+        return _to_array(value)
 
     @classmethod
     def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
-        def validate(value: Any) -> np.ndarray:
-            if isinstance(value, np.ndarray):
-                return value
-            if is_encoded_array(value):
-                try:
-                    return decode_array(value)
-                except CodecError as exc:
-                    raise ValueError(str(exc)) from None
-            if isinstance(value, (list, tuple)):
-                array = np.asarray(value)
-                if array.dtype == object:
-                    raise ValueError("nested lists must be rectangular and numeric")
-                return array
-            raise ValueError(f"expected an array ({{dtype, shape, data}} map or nested lists), got {type(value).__name__}")
-
         return core_schema.no_info_plain_validator_function(
-            validate,
+            cls._validate,
             serialization=core_schema.plain_serializer_function_ser_schema(
                 lambda a: a.tolist(), when_used="json"
             ),
         )
+
+    @classmethod
+    def __get_pydantic_json_schema__(cls, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+        # The map only: nested lists become int64 or float64 arrays, which no dtype-checked field
+        # but the pose takes (it says so in its own schema).
+        return dict(ENCODED_ARRAY_SCHEMA)
 
 
 NDArray = Annotated[np.ndarray, _NDArrayAnnotation]
@@ -77,27 +129,54 @@ def check_rigid(matrix: Any, tolerance: float = RIGIDITY_TOLERANCE) -> np.ndarra
 
 
 class _PoseAnnotation(_NDArrayAnnotation):
+    """A pose on the wire: float64, or nested lists of numbers; rigid, with its camera centre within
+    +-:data:`MAX_COORDINATE`. A float32 pose is refused, not widened: widening would hide the
+    sender's precision loss (float32 carries ~7 digits, millimetres only within 10 km)."""
+
     @classmethod
-    def __get_pydantic_core_schema__(cls, source: Any, handler: GetCoreSchemaHandler) -> core_schema.CoreSchema:
-        array_schema = super().__get_pydantic_core_schema__(source, handler)
-        return core_schema.no_info_after_validator_function(check_rigid, array_schema)
+    def _validate(cls, value: Any) -> np.ndarray:
+        array = _to_array(value)
+        if not isinstance(value, (list, tuple)) and array.dtype != np.float64:
+            raise ValueError(f"pose dtype must be float64, got {array.dtype} (convert with np.asarray(pose, dtype=np.float64))")
+        T = check_rigid(array)
+        far = float(np.max(np.abs(T[:3, 3])))
+        if far > MAX_COORDINATE:
+            raise ValueError(f"pose translation {T[:3, 3].tolist()} is beyond +-{MAX_COORDINATE:g} m (MAX_COORDINATE); "
+                             "use a local world frame")
+        return T
+
+    @classmethod
+    def __get_pydantic_json_schema__(cls, schema: core_schema.CoreSchema, handler: GetJsonSchemaHandler) -> JsonSchemaValue:
+        encoded = {**ENCODED_ARRAY_SCHEMA, "title": "EncodedPose", "properties": {
+            **ENCODED_ARRAY_SCHEMA["properties"],
+            "dtype": {"type": "string", "const": "float64"},
+            "shape": {"type": "array", "items": {"type": "integer"}, "const": [4, 4]},
+        }}
+        rows = {"type": "array", "items": {"type": "array", "items": {"type": "number"}, "minItems": 4, "maxItems": 4},
+                "minItems": 4, "maxItems": 4}
+        return {"anyOf": [encoded, rows], "description": "rigid 4x4 camera-to-world matrix, float64"}
 
 
 PoseMatrix = Annotated[np.ndarray, _PoseAnnotation]
 """A validated rigid 4x4 camera-to-world matrix (float64)."""
 
+MAX_IMAGE_SIDE = 16384
+"""Largest image width or height, pixels."""
+MAX_FOCAL_PX = 1e6
+"""Largest focal length, pixels (a 0.9 degree field of view across the widest image)."""
+
 
 class Intrinsics(BaseModel):
     """Pinhole intrinsics in pixels, no distortion."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(**WIRE_CONFIG, frozen=True)
 
-    fx: float = Field(gt=0, allow_inf_nan=False, description="focal length along x, pixels")
-    fy: float = Field(gt=0, allow_inf_nan=False, description="focal length along y, pixels")
-    cx: float = Field(allow_inf_nan=False, description="principal point x, pixels")
-    cy: float = Field(allow_inf_nan=False, description="principal point y, pixels")
-    width: int = Field(ge=1, le=16384)
-    height: int = Field(ge=1, le=16384)
+    fx: float = Field(gt=0, le=MAX_FOCAL_PX, description="focal length along x, pixels")
+    fy: float = Field(gt=0, le=MAX_FOCAL_PX, description="focal length along y, pixels")
+    cx: float = Field(ge=-MAX_IMAGE_SIDE, le=2 * MAX_IMAGE_SIDE, description="principal point x, pixels")
+    cy: float = Field(ge=-MAX_IMAGE_SIDE, le=2 * MAX_IMAGE_SIDE, description="principal point y, pixels")
+    width: int = Field(ge=1, le=MAX_IMAGE_SIDE)
+    height: int = Field(ge=1, le=MAX_IMAGE_SIDE)
 
     @classmethod
     def from_vertical_fov(cls, width: int, height: int, vfov_deg: float = 60.0) -> "Intrinsics":
@@ -128,16 +207,14 @@ class Intrinsics(BaseModel):
 class Box(BaseModel):
     """Axis-aligned box in world metres."""
 
-    model_config = ConfigDict(frozen=True, extra="forbid")
+    model_config = ConfigDict(**WIRE_CONFIG, frozen=True)
 
-    min: tuple[float, float, float]
-    max: tuple[float, float, float]
+    min: Vector3
+    max: Vector3
 
     @model_validator(mode="after")
     def _ordered(self) -> "Box":
         lo, hi = np.asarray(self.min), np.asarray(self.max)
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
-            raise ValueError("box corners must be finite")
         if not np.all(hi > lo):
             raise ValueError(f"box max {self.max} must exceed min {self.min} on every axis")
         return self

@@ -19,17 +19,19 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENCODING = "application/msgpack"
 """Zenoh encoding of every request and reply payload."""
 
-PLANNER_PROCEDURES = ("health", "create_session", "list_sessions")
-SESSION_PROCEDURES = ("observe", "plan", "state", "reset", "close")
+PLANNER_PROCEDURES = ("health", "metrics", "schema", "create_session", "list_sessions")
+SESSION_PROCEDURES = ("observe", "plan", "state", "reset", "close", "cancel")
 
-# Planner names and session ids become key chunks: no '/', no wildcards, no '$' or '#'.
-_NAME = re.compile(r"^[A-Za-z0-9_\-.]{1,64}$")
+# Planner names and session ids become key chunks (no '/', no wildcards, no '$' or '#') and folder
+# names of the journal (no leading '.': hidden, and the journal's own .broken-/.closed- names).
+_NAME = re.compile(r"^[A-Za-z0-9_\-][A-Za-z0-9_\-.]{0,63}$")
 
 
 def check_name(name: str, what: str = "planner name") -> str:
     """Return ``name`` if it can be a single key chunk, else raise ``ValueError``."""
     if not isinstance(name, str) or not _NAME.match(name):
-        raise ValueError(f"{what} {name!r} must match {_NAME.pattern} (letters, digits, '_', '-', '.')")
+        raise ValueError(f"{what} {name!r} must match {_NAME.pattern} (1-64 letters, digits, '_', '-', '.'; "
+                         "not starting with '.')")
     return name
 
 
@@ -48,6 +50,26 @@ def session_key(planner: str, session_id: str, procedure: str) -> str:
 def alive_key(planner: str) -> str:
     """Liveliness token, declared only once the planner is ready to answer."""
     return f"{planner_prefix(planner)}/alive"
+
+
+# str(ZenohId): lowercase hex of up to 16 bytes, leading zeros dropped (so 1 to 32 digits).
+ZENOH_ID = re.compile(r"^[0-9a-f]{1,32}$")
+
+
+def owned_alive_key(planner: str, zid: object) -> str:
+    """The second liveliness token by which a daemon names itself, ``magician/<planner>/@v1/alive/<zid>``:
+    Zenoh does not tell who declared a token, and the SDK takes only replies from that node.
+    ``zid``: the daemon's ``session.info.zid()`` or its string form."""
+    zid = str(zid)
+    if not ZENOH_ID.match(zid):
+        raise ValueError(f"{zid!r} is not a Zenoh id (1 to 32 lowercase hex digits)")
+    return f"{alive_key(planner)}/{zid}"
+
+
+def alive_selector(planner: str) -> str:
+    """What a client subscribes to: ``magician/<planner>/@v1/alive/**``, which matches both the plain
+    token (``**`` matches zero chunks) and the owned ones."""
+    return f"{alive_key(planner)}/**"
 
 
 def queryable_key(planner: str) -> str:

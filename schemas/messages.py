@@ -16,8 +16,9 @@ from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 from pydantic_core import PydanticCustomError
 
 from .action_space import ActionSpace
+from .codec import WIRE_CONFIG, WIRE_TYPE_ERRORS, describe_wire_value
 from .errors import ErrorBody, ErrorCode
-from .geometry import Box, Intrinsics, NDArray, PoseMatrix
+from .geometry import Box, Coordinate, Intrinsics, NDArray, PoseMatrix
 from .version import PROTOCOL_VERSION
 
 MAX_DEPTH_PIXELS = 4096 * 2048
@@ -37,7 +38,9 @@ DEFAULT_SENSOR_INTRINSICS = Intrinsics.from_vertical_fov(456, 256, 60.0)
 
 
 class WireModel(BaseModel):
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+    """Strict: see :data:`~magician.schemas.codec.WIRE_CONFIG` for what each field type accepts."""
+
+    model_config = ConfigDict(**WIRE_CONFIG, arbitrary_types_allowed=True)
 
 
 class Request(WireModel):
@@ -46,6 +49,16 @@ class Request(WireModel):
 
 class Reply(WireModel):
     protocol_version: int = PROTOCOL_VERSION
+
+
+MAX_TOKEN_LENGTH = 128
+
+
+class SessionRequest(Request):
+    """A request addressed to one session: it carries the session's token, the secret that
+    ``create_session`` returned. Without it the call is ``permission_denied``."""
+
+    token: str = Field(default="", max_length=MAX_TOKEN_LENGTH, description="the session's token (from create_session)")
 
 
 # ---------------------------------------------------------------- sessions
@@ -66,6 +79,11 @@ class PlanParams(WireModel):
     explored_fraction: float = Field(
         default=0.02, ge=0.0, le=1.0,
         description="status 'explored' once the best accumulated gain falls below this fraction of the first plan's",
+    )
+    deadline_s: float = Field(
+        default=60.0, gt=0.0, le=3600.0,
+        description="time budget of one plan call, seconds: past it the search stops and the plan returns the best "
+        "trajectory found so far with status 'deadline'",
     )
     trap_steps: int = Field(
         default=8, ge=0, le=1000,
@@ -141,6 +159,16 @@ class SessionSpec(WireModel):
     )
     label: str = Field(default="", max_length=256, description="free text shown by list_sessions")
 
+    @model_validator(mode="after")
+    def _cameras_reach_the_bounds(self) -> "SessionSpec":
+        lo, hi = self.action_space.camera_span()
+        gap = np.maximum(0.0, np.maximum(np.asarray(self.bounds.min) - hi, lo - np.asarray(self.bounds.max)))
+        distance = float(np.linalg.norm(gap))
+        if distance > self.sensor_range:
+            raise ValueError(f"the action space's camera positions are {distance:g} m from the bounds at the nearest, "
+                             f"beyond sensor_range ({self.sensor_range:g} m): no frame could observe the scene")
+        return self
+
     @property
     def planning_camera(self) -> Intrinsics:
         # 1/8 (57x32 for the default sensor): a pixel then spans ~0.7 m at 20 m, about one proxy
@@ -173,6 +201,41 @@ class HealthReply(Reply):
     n_sessions: int
     uptime_s: float
     strategies: list[str]
+    boot_id: str = Field(default="", description="random id of this run of the daemon: it changes when the planner restarts")
+    zenoh_id: str = Field(default="", description="the daemon's Zenoh session id (the replier id of its replies)")
+
+
+class MetricsRequest(Request):
+    pass
+
+
+class MetricsReply(Reply):
+    """Load and budgets of a planner, for schedulers (``PlannerPool``) and monitoring."""
+
+    planner: str
+    boot_id: str
+    uptime_s: float
+    n_sessions: int
+    max_sessions: int
+    queued_requests: int = Field(description="requests accepted and waiting for a worker")
+    queued_bytes: int = Field(description="payload bytes of the queued requests")
+    running: int = Field(description="requests being computed now")
+    memory_budget_bytes: int
+    memory_reserved_bytes: int = Field(description="sum of the open sessions' estimated costs")
+    rss_bytes: int
+    served: dict[str, int] = Field(default_factory=dict, description="requests answered since start, per procedure")
+    refused: dict[str, int] = Field(default_factory=dict, description="requests refused since start, per error code")
+    state_dir: Optional[str] = None
+
+
+class SchemaRequest(Request):
+    pass
+
+
+class SchemaReply(Reply):
+    """JSON Schema of every procedure's request and reply (the same files as docs/schema/)."""
+
+    schemas: dict[str, Any]
 
 
 class CreateSessionRequest(Request):
@@ -183,20 +246,25 @@ class CreateSessionRequest(Request):
 class CreateSessionReply(Reply):
     session_id: str
     spec: SessionSpec
+    token: str = Field(description="the session's secret: every call to the session must carry it; keep it private")
 
 
 class ListSessionsRequest(Request):
-    pass
+    tokens: list[Annotated[str, Field(max_length=MAX_TOKEN_LENGTH)]] = Field(
+        default_factory=list, max_length=4096,
+        description="tokens of the sessions the caller holds: only those sessions are listed",
+    )
 
 
 class ListSessionsReply(Reply):
     sessions: list[SessionInfo]
+    n_hidden: int = Field(default=0, description="open sessions not listed because the caller holds no token of theirs")
 
 
 # ---------------------------------------------------------------- observe
 
-Point3 = Annotated[list[Annotated[float, Field(allow_inf_nan=False)]], Field(min_length=3, max_length=3)]
-"""A point in world metres: three finite numbers."""
+Point3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
+"""A point in world metres: three finite numbers within +-MAX_COORDINATE."""
 
 
 class MoveReport(WireModel):
@@ -233,12 +301,12 @@ class MoveReport(WireModel):
         return self
 
 
-class ObserveRequest(Request):
+class ObserveRequest(SessionRequest):
     """One posed depth frame. ``depth`` is float32 metres of z-depth, or uint16 with ``depth_scale``
     metres per unit (0.001 for millimetres). 0, NaN and +inf mean no return; negative is invalid."""
 
     seq: int = Field(ge=0, lt=2**63, description="client sequence number; a repeated seq is acknowledged, not integrated twice")
-    depth: NDArray
+    depth: NDArray = Field(description="[H, W] z-depth image: float32 metres, or uint16 with depth_scale")
     pose: PoseMatrix = Field(description="camera-to-world 4x4 (OpenCV camera axes), float64")
     depth_scale: Optional[float] = Field(default=None, gt=0.0, allow_inf_nan=False)
     intrinsics: Optional[Intrinsics] = Field(default=None, description="default: the session's sensor_intrinsics")
@@ -310,6 +378,10 @@ class PlanStatus(str, Enum):
     ESCAPE = "escape"
     """The robot was trapped (no translation for ``trap_steps`` frames, or nothing to gain within the
     horizon): the plan leads it to the nearest reachable pose elsewhere that sees unexplored space."""
+    DEADLINE = "deadline"
+    """The plan ran out of its time budget (``deadline_s``): the trajectory is the best found so far."""
+    CANCELLED = "cancelled"
+    """A ``cancel`` call stopped the plan: the trajectory is the best found so far (possibly none)."""
 
 
 def _optional_copy(model: type[BaseModel]) -> dict[str, Any]:
@@ -324,8 +396,13 @@ def _optional_copy(model: type[BaseModel]) -> dict[str, Any]:
     return fields
 
 
-class _PlanRequestBase(Request):
+class _PlanRequestBase(SessionRequest):
     return_beams: bool = False
+    request_id: Optional[str] = Field(
+        default=None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.-]+$",
+        description="client-chosen id of this plan call: a retry with the id of the session's last plan gets that "
+        "plan's reply again instead of a new plan (safe retries across a lost reply or a planner restart)",
+    )
 
     def overrides(self) -> dict[str, Any]:
         """The :class:`PlanParams` fields this request sets."""
@@ -361,7 +438,7 @@ class Beam(WireModel):
 class PlanResult(Reply):
     """A trajectory of camera-to-world poses from the current pose (exclusive)."""
 
-    status: PlanStatus
+    status: PlanStatus = Field(strict=False)  # the value string on the wire
     reason: str
     strategy: str
     poses: NDArray = Field(description="[N, 4, 4] camera-to-world poses, float64")
@@ -389,7 +466,7 @@ class PlanResult(Reply):
 # ---------------------------------------------------------------- state / reset / close
 
 
-class StateRequest(Request):
+class StateRequest(SessionRequest):
     include_points: bool = Field(default=False, description="also return (a subsample of) the surface map")
     max_points: int = Field(default=200_000, ge=1, le=5_000_000)
 
@@ -405,7 +482,7 @@ class StateReply(Reply):
     map_points: Optional[NDArray] = Field(default=None, description="[M, 3] float32, when requested")
 
 
-class ResetRequest(Request):
+class ResetRequest(SessionRequest):
     pass
 
 
@@ -413,7 +490,7 @@ class ResetReply(Reply):
     session_id: str
 
 
-class CloseRequest(Request):
+class CloseRequest(SessionRequest):
     pass
 
 
@@ -422,8 +499,20 @@ class CloseReply(Reply):
     n_frames: int
 
 
+class CancelRequest(SessionRequest):
+    pass
+
+
+class CancelReply(Reply):
+    session_id: str
+    cancelled: int = Field(description="requests stopped: the running plan (it replies with status 'cancelled') "
+                           "and the session's queued requests (they reply 'cancelled')")
+
+
 PROCEDURES: dict[str, tuple[type[Request], type[Reply]]] = {
     "health": (HealthRequest, HealthReply),
+    "metrics": (MetricsRequest, MetricsReply),
+    "schema": (SchemaRequest, SchemaReply),
     "create_session": (CreateSessionRequest, CreateSessionReply),
     "list_sessions": (ListSessionsRequest, ListSessionsReply),
     "observe": (ObserveRequest, ObserveReply),
@@ -431,6 +520,7 @@ PROCEDURES: dict[str, tuple[type[Request], type[Reply]]] = {
     "state": (StateRequest, StateReply),
     "reset": (ResetRequest, ResetReply),
     "close": (CloseRequest, CloseReply),
+    "cancel": (CancelRequest, CancelReply),
 }
 """Procedure name -> (request model, reply model)."""
 
@@ -451,8 +541,12 @@ def validation_error_body(exc: Any, what: str, max_listed: int = 5) -> ErrorBody
 
 
 def error_details(exc: Any) -> list[dict[str, Any]]:
-    """Compact, msgpack-safe list of pydantic validation errors: where, what, and the message."""
+    """Compact, msgpack-safe list of pydantic validation errors: where, what, and the message (which
+    says what was sent when the type or value was wrong: "Input should be a valid integer (got str '7')")."""
     out = []
-    for err in exc.errors(include_url=False, include_input=False):
-        out.append({"loc": ".".join(str(p) for p in err["loc"]), "type": err["type"], "msg": err["msg"]})
+    for err in exc.errors(include_url=False):
+        msg = err["msg"]
+        if err["type"] in WIRE_TYPE_ERRORS:
+            msg = f"{msg} (got {describe_wire_value(err.get('input'))})"
+        out.append({"loc": ".".join(str(p) for p in err["loc"]), "type": err["type"], "msg": msg})
     return out

@@ -19,6 +19,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import zenoh  # noqa: E402
 
+from .budget import parse_size  # noqa: E402
 from .device import DEVICE_CHOICES, DeviceUnavailable  # noqa: E402
 from .server import ServiceConfig, run_server  # noqa: E402
 
@@ -31,12 +32,21 @@ def _help(name: str) -> str:
     return field.description + ("" if default in (None, []) else f" (default: {default})")
 
 
+def _size(text: str) -> int:
+    try:
+        return parse_size(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="magician-service",
         description="MAGICIAN active-mapping planner served over Zenoh. Clients (magician.client) connect "
         "to one of the --listen endpoints and address this daemon by its --planner name.",
-        epilog="Logs go to stderr. Stop with SIGINT or SIGTERM (exit code 0). torch runs one OpenMP "
+        epilog="Logs go to stderr. Stop with SIGINT or SIGTERM (exit code 0): a plan in flight is cancelled and "
+        "replies with its best trajectory so far, queued requests get 'unavailable'. Sizes take K, M, G suffixes "
+        "(powers of 1024). torch runs one OpenMP "
         "thread unless OMP_NUM_THREADS says otherwise (faster for the planner's element-wise work); "
         "the renderer's numba kernels use NUMBA_NUM_THREADS (default: all cores).",
     )
@@ -46,6 +56,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--device", default=_FIELDS["device"].default, choices=DEVICE_CHOICES, help=_help("device"))
     parser.add_argument("--zenoh-config", metavar="FILE", help=_help("zenoh_config"))
     parser.add_argument("--max-sessions", type=int, default=_FIELDS["max_sessions"].default, metavar="N", help=_help("max_sessions"))
+    parser.add_argument("--max-memory", type=_size, metavar="SIZE", help=_help("max_memory"))
+    parser.add_argument("--max-request-bytes", type=_size, default=_FIELDS["max_request_bytes"].default, metavar="SIZE",
+                        help=_help("max_request_bytes"))
+    parser.add_argument("--max-queued-requests", type=int, default=_FIELDS["max_queued_requests"].default, metavar="N",
+                        help=_help("max_queued_requests"))
+    parser.add_argument("--max-queued-bytes", type=_size, metavar="SIZE", help=_help("max_queued_bytes"))
+    parser.add_argument("--workers", type=int, default=_FIELDS["workers"].default, metavar="N", help=_help("workers"))
+    parser.add_argument("--state-dir", metavar="DIR", help=_help("state_dir"))
+    parser.add_argument("--fsync", default=_FIELDS["fsync"].default, choices=("always", "interval", "never"),
+                        help=_help("fsync"))
     parser.add_argument("--occupancy-weights", action="append", default=[], metavar="DIR", help=_help("occupancy_weights"))
     parser.add_argument(
         "--log-level", default=_FIELDS["log_level"].default,

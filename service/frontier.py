@@ -14,6 +14,7 @@ otherwise pull the robot back to that pose forever. There is no gain model: gain
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any, Hashable
 
 import numpy as np
@@ -76,17 +77,24 @@ def count_in_view(points: np.ndarray, poses: np.ndarray, intrinsics: Intrinsics,
     return inside.sum(axis=1)
 
 
+@dataclass(frozen=True)
+class _Sweep:
+    """How far a breadth-first search got: ``found`` is (states, actions) from the root, None if
+    the robot can move but no state it reached sees a frontier point, ``()`` if it cannot move."""
+
+    found: tuple[list, list[str]] | None | tuple[()]
+    n_searched: int  # states reached, the root included
+    budget_spent: bool  # stopped at MAX_BFS_STATES with states still unexplored
+
+
 def _bfs_plan(space: RobotSpace, root: Any, frontier: np.ndarray, checker: CollisionChecker, intrinsics: Intrinsics,
               reach: float, visited: set, min_count: int,
-              avoid_positions: frozenset = frozenset()) -> tuple[list, list[str]] | None | tuple[()]:
+              avoid_positions: frozenset = frozenset()) -> _Sweep:
     """Breadth-first over action-space states (every move costs one step, rotations included) to
     the nearest unvisited state that sees at least ``min_count`` frontier points; of the states at
     that depth, the one that sees the most (ties: BFS order, which follows the move order). If no
     reachable state sees that many, the nearest of those that see the most (at least one).
-    ``avoid_positions``: ``space.position_key`` of positions where no state is a goal.
-
-    Returns (states, actions) from ``root``; None if the robot can move but no unvisited state in
-    reach sees any frontier point; ``()`` if it cannot move at all."""
+    ``avoid_positions``: ``space.position_key`` of positions where no state is a goal."""
     root_key = space.state_key(root)
     parents: dict[Hashable, tuple[Hashable, str, Any] | None] = {root_key: None}
     layer = [root]
@@ -122,14 +130,15 @@ def _bfs_plan(space: RobotSpace, root: Any, frontier: np.ndarray, checker: Colli
         counts[fresh] = count_in_view(frontier, np.stack([space.pose(s) for s, f in zip(layer, fresh) if f]),
                                       intrinsics, reach)
         if counts.max() >= min_count:
-            return _path(parents, keys[int(np.argmax(counts))])
+            return _Sweep(_path(parents, keys[int(np.argmax(counts))]), len(parents), False)
         if counts.max() > best[0]:
             best = (int(counts.max()), keys[int(np.argmax(counts))])
+    budget_spent = bool(layer) and len(parents) >= MAX_BFS_STATES
     if best[0] > 0:
         # No pose sees min_count any more (late in an episode the frontier is scattered in small
         # pieces): the nearest of those that see the most of it, rather than stopping early.
-        return _path(parents, best[1])
-    return None if moved or space.can_rotate else ()
+        return _Sweep(_path(parents, best[1]), len(parents), budget_spent)
+    return _Sweep(None if moved or space.can_rotate else (), len(parents), budget_spent)
 
 
 def _path(parents: dict, key: Hashable) -> tuple[list, list[str]]:
@@ -143,11 +152,46 @@ def _path(parents: dict, key: Hashable) -> tuple[list, list[str]]:
     return states[::-1], actions[::-1]
 
 
-def frontier_path(space: RobotSpace, root: Any, proxies: ProxyPoints, checker: CollisionChecker, intrinsics: Intrinsics,
-                  reach: float, visited: set | None = None, robot_positions: np.ndarray | None = None,
-                  avoid_positions: frozenset = frozenset()) -> tuple[str, list, list[str], int]:
-    """(status, states, actions, n_frontier): status is "ok", "explored" (no frontier left, or no
-    unvisited pose that sees one is reachable) or "no_free_move" (the robot cannot move at all).
+@dataclass(frozen=True)
+class FrontierSearch:
+    """What :func:`frontier_search` found: ``status`` "ok" (``states`` and ``actions`` lead to the
+    goal), "explored" (no frontier left, or none seen from a pose the search reached) or
+    "no_free_move" (the robot cannot move at all)."""
+
+    status: str
+    states: list
+    actions: list[str]
+    n_frontier: int
+    n_searched: int = 0
+    """States the breadth-first search reached (the robot's own included)."""
+    budget_spent: bool = False
+    """The search stopped at :data:`MAX_BFS_STATES` with reachable states left unexplored."""
+    reach: float = math.inf
+    """How far a frontier point may be from a pose that looks at it, metres."""
+
+    @property
+    def reason(self) -> str:
+        """Why the status, in words that agree with it (a plan's ``reason``)."""
+        if self.status == "ok":
+            return f"nearest pose that sees some of the {self.n_frontier} frontier points is {len(self.actions)} moves away"
+        if self.status == "no_free_move":
+            return "every translation from here passes too close to a mapped obstacle"
+        if self.n_frontier == 0:
+            return "explored: no frontier left between seen-free and unknown space"
+        sees = "sees one" + (f" within {self.reach:g} m" if math.isfinite(self.reach) else "")
+        if self.budget_spent:
+            return (f"explored as far as the search reaches: {self.n_frontier} frontier points remain, but none of the "
+                    f"{self.n_searched:,} poses nearest the robot (the search budget, MAX_BFS_STATES) that it has not "
+                    f"been at {sees}; poses farther away were not searched")
+        return (f"explored: {self.n_frontier} frontier points remain, but no pose the robot can reach (all "
+                f"{self.n_searched:,} searched) and has not been at {sees}: the rest of the frontier is out of reach")
+
+
+def frontier_search(space: RobotSpace, root: Any, proxies: ProxyPoints, checker: CollisionChecker,
+                    intrinsics: Intrinsics, reach: float, visited: set | None = None,
+                    robot_positions: np.ndarray | None = None,
+                    avoid_positions: frozenset = frozenset()) -> FrontierSearch:
+    """The moves to the nearest reachable pose that sees the frontier, and why not if there is none.
 
     ``visited``: ``space.state_key`` of every pose the robot has been at
     (the root counts as visited whether listed or not); none of them is a goal.
@@ -158,14 +202,25 @@ def frontier_path(space: RobotSpace, root: Any, proxies: ProxyPoints, checker: C
     visited = set(visited or ()) | {space.state_key(root)}
     frontier = frontier_points(proxies, robot_positions)
     if len(frontier) == 0:
-        return "explored", [], [], 0
+        return FrontierSearch("explored", [], [], 0, reach=reach)
     min_count = max(1, math.ceil(MIN_FRONTIER_FRACTION * len(frontier)))
-    found = _bfs_plan(space, tuple(root), frontier, checker, intrinsics, reach, visited, min_count, avoid_positions)
+    sweep = _bfs_plan(space, tuple(root), frontier, checker, intrinsics, reach, visited, min_count, avoid_positions)
+    found = sweep.found
     if found is None:  # the robot can move, but no pose in reach is worth going to
-        return "explored", [], [], len(frontier)
-    if not found or not found[1]:
-        return "no_free_move", [], [], len(frontier)
-    return "ok", found[0], found[1], len(frontier)
+        status, states, actions = "explored", [], []
+    elif not found or not found[1]:
+        status, states, actions = "no_free_move", [], []
+    else:
+        status, (states, actions) = "ok", found
+    return FrontierSearch(status, states, actions, len(frontier), sweep.n_searched, sweep.budget_spent, reach)
+
+
+def frontier_path(space: RobotSpace, root: Any, proxies: ProxyPoints, checker: CollisionChecker, intrinsics: Intrinsics,
+                  reach: float, visited: set | None = None, robot_positions: np.ndarray | None = None,
+                  avoid_positions: frozenset = frozenset()) -> tuple[str, list, list[str], int]:
+    """(status, states, actions, n_frontier) of :func:`frontier_search` (same arguments)."""
+    search = frontier_search(space, root, proxies, checker, intrinsics, reach, visited, robot_positions, avoid_positions)
+    return search.status, search.states, search.actions, search.n_frontier
 
 
 def frontier_reach(space: RobotSpace, sensor_range: float) -> float:

@@ -96,6 +96,7 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
         space, space.snap(view.current_pose), gaussians.novelty,
         lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range, blocks),
         checker, beam_width, horizon, frozenset(visited_keys(space, view.camera_poses)), params.discount,
+        stop=view.stop.status,
     )
     best = result.best
     stats = PlanStats(
@@ -113,6 +114,11 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
         beams = [Beam(poses=np.stack([space.pose(s) for s in b.states[1:]]).reshape(-1, 4, 4), actions=b.actions,
                       gain=b.total) for b in result.beams]
     exits = root_exits(view, checker)
+    if result.stopped is not None:  # no 'explored' verdict, no reference and no escape from a cut search
+        why = "cancelled" if result.stopped == PlanStatus.CANCELLED else f"deadline_s {params.deadline_s:g} s passed"
+        return plan_outcome(view, params, poses, best.actions, best.gains, stats, status=result.stopped, beams=beams,
+                            reason=f"{why} after {result.depth_reached} of {horizon} depths: best beam so far, "
+                            f"accumulated gain {best.total:.1f}")
     if not best.actions or (exits.n_moves and not exits.n_free):
         return plan_outcome(view, params, poses, best.actions, best.gains, stats, status=PlanStatus.NO_FREE_MOVE,
                             beams=beams, reason=exits.blocked_reason(view.collision_radius, bool(best.actions)))

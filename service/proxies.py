@@ -130,6 +130,20 @@ def view_direction_bins(directions: torch.Tensor) -> torch.Tensor:
     return e * VIEW_AZIMUTH_BINS + a
 
 
+def _pack_bits(flags: torch.Tensor) -> torch.Tensor:
+    """[N, B] bool -> [N, ceil(B / 8)] uint8, most significant bit first."""
+    n, b = flags.shape
+    padded = F.pad(flags.to(torch.uint8), (0, -b % 8)).reshape(n, (b + 7) // 8, 8)
+    weights = torch.tensor([128, 64, 32, 16, 8, 4, 2, 1], dtype=torch.uint8, device=flags.device)
+    return (padded * weights).sum(-1, dtype=torch.uint8)
+
+
+def _unpack_bits(packed: torch.Tensor, n_bits: int) -> torch.Tensor:
+    """Inverse of :func:`_pack_bits`: [N, ceil(n_bits / 8)] uint8 -> [N, n_bits] bool."""
+    weights = torch.tensor([128, 64, 32, 16, 8, 4, 2, 1], dtype=torch.uint8, device=packed.device)
+    return ((packed[:, :, None] & weights) != 0).reshape(len(packed), packed.shape[1] * 8)[:, :n_bits]
+
+
 def _lattice_shape(extent: np.ndarray, count: int) -> tuple[int, int, int]:
     """Cells per axis, roughly cubic, with a product as close to ``count`` as floor/ceil allow."""
     edge = (float(np.prod(extent)) / count) ** (1.0 / 3.0)
@@ -225,6 +239,33 @@ class ProxyPoints:
         self.surface_distance = torch.full((p,), math.inf, dtype=torch.float32, device=dev)
         self.swept = torch.zeros(p, dtype=torch.bool, device=dev)
         self.occlusion_depth = torch.full((p,), math.inf, dtype=torch.float32, device=dev)
+
+    _STATE_FIELDS = ("n_in_frustum", "n_behind", "ever_in_view", "surface_distance", "swept", "occlusion_depth")
+
+    def state_dict(self) -> dict:
+        """Positions and per-point state, on the CPU; the view histogram bit-packed ([P, 13] uint8
+        instead of [P, 98] bool: it is most of a snapshot otherwise)."""
+        state = {name: getattr(self, name).cpu() for name in self._STATE_FIELDS}
+        state.update(lattice_shape=list(self.lattice_shape), positions=self.positions.cpu(),
+                     view_hist_bits=_pack_bits(self.view_hist.reshape(len(self), -1)).cpu())
+        return state
+
+    def load_state_dict(self, state: dict) -> None:
+        """Take the positions and per-point state of :meth:`state_dict` (same lattice), onto ``device``."""
+        if [int(n) for n in state["lattice_shape"]] != list(self.lattice_shape):
+            raise ValueError(f"proxy state is for a lattice of shape {list(state['lattice_shape'])}; "
+                             f"these proxies fill {list(self.lattice_shape)}")
+        # Copies: integrate() updates these tensors in place, and the state may be loaded again.
+        loaded = {name: state[name].to(self.device, copy=True) for name in (*self._STATE_FIELDS, "positions")}
+        hist = _unpack_bits(state["view_hist_bits"], VIEW_ELEVATION_BINS * VIEW_AZIMUTH_BINS)
+        loaded["view_hist"] = hist.reshape(-1, VIEW_ELEVATION_BINS, VIEW_AZIMUTH_BINS).to(self.device)
+        for name, value in loaded.items():
+            mine = getattr(self, name)
+            if value.shape != mine.shape or value.dtype != mine.dtype:
+                raise ValueError(f"proxy state {name}: {value.dtype} {list(value.shape)}, expected "
+                                 f"{mine.dtype} {list(mine.shape)}")
+        for name, value in loaded.items():
+            setattr(self, name, value)
 
     # Tolerances in metres.
     @property

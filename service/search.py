@@ -21,7 +21,7 @@ from typing import Any, Callable, Hashable, Sequence
 import numpy as np
 import torch
 
-from magician.schemas import RobotSpace
+from magician.schemas import PlanStatus, RobotSpace
 
 from .collision import CollisionChecker
 from .gain import ViewEffect
@@ -55,6 +55,8 @@ class SearchResult:
     render_time_s: float = 0.0
     search_time_s: float = 0.0
     depth_reached: int = 0
+    stopped: PlanStatus | None = None
+    """``DEADLINE`` or ``CANCELLED`` when the search stopped before ``horizon``; ``None`` otherwise."""
 
 
 class ViewCache:
@@ -118,6 +120,7 @@ def beam_search(
     horizon: int,
     visited: frozenset = frozenset(),
     discount: float = 1.0,
+    stop: Callable[[], PlanStatus | None] | None = None,
 ) -> SearchResult:
     """Keep the ``beam_width`` best partial trajectories by accumulated gain for ``horizon`` depths.
 
@@ -130,12 +133,19 @@ def beam_search(
     Ties are broken by insertion order (parent rank, then move order), so the result is
     deterministic. If no child survives at some depth the search stops there; the best beam may
     then be shorter than ``horizon`` (empty if the root itself has no free move).
+
+    ``stop`` is polled before each depth: when it returns a status (the plan's deadline passed, or
+    it was cancelled) the search keeps the beams of the depths it finished.
     """
     t_start = time.perf_counter()
     cache = ViewCache(space, evaluate)
     beams = [BeamPath(states=[root], actions=[], gains=[], novelty=base_novelty)]
     n_candidates = n_rejected = depth = 0
+    stopped = None
     for depth in range(1, horizon + 1):
+        if stop is not None and (stopped := stop()) is not None:
+            depth -= 1
+            break
         children, rejected = expand(space, beams, checker, visited)
         n_candidates += len(children) + rejected
         n_rejected += rejected
@@ -166,4 +176,5 @@ def beam_search(
         render_time_s=cache.render_time_s,
         search_time_s=elapsed - cache.render_time_s,
         depth_reached=depth,
+        stopped=stopped,
     )

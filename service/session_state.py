@@ -31,7 +31,7 @@ from .collision import Refusal
 from .errors import ServiceError
 from .occupancy import GeometricOccupancy, ObservedFrame, OccupancyModel
 from .proxies import ProxyPoints, proxy_count
-from .session_view import PlanUpdate, SessionView, Strategy
+from .session_view import PlanOutcome, PlanUpdate, SessionView, StopSignal, Strategy
 from .surface_map import SurfaceMap
 
 MAX_POINTS_PER_VOXEL = 4
@@ -133,7 +133,9 @@ class SessionState:
         self.occupancy.observe(self.proxies, ObservedFrame(update, swept, np.asarray(request.pose, dtype=np.float64)))
         n_added = self.map.add(inside_t)
         self.camera_poses.append(np.array(request.pose, dtype=np.float64))
-        self.last_seq = request.seq
+        # The highest seq, not the latest: a client attaching after a restart resumes after it, and
+        # frames arriving out of order must not make it resend (and the planner drop) newer ones.
+        self.last_seq = request.seq if self.last_seq is None else max(self.last_seq, request.seq)
         self._remember_seq(request.seq)
         self._commit_move(move, reported=request.last_move is not None)
         return self._observe_reply(request.seq, integrated=True, n_valid=int(points.shape[0]), n_added=n_added)
@@ -166,9 +168,11 @@ class SessionState:
             n_frames=self.n_frames,
         )
 
-    def view(self) -> SessionView:
-        """What a strategy reads of this session (it needs at least one frame)."""
+    def view(self, stop: StopSignal | None = None) -> SessionView:
+        """What a strategy reads of this session (it needs at least one frame); ``stop`` is the
+        plan's deadline and cancellation."""
         return SessionView(
+            stop=stop or StopSignal(),
             spec=self.spec,
             camera_poses=tuple(self.camera_poses),
             map=self.map,
@@ -182,16 +186,20 @@ class SessionState:
             frames_since_translation=self.frames_since_translation,
         )
 
-    def plan(self, params: PlanParams, return_beams: bool = False) -> PlanResult:
+    def plan(self, params: PlanParams, return_beams: bool = False, stop: StopSignal | None = None) -> PlanResult:
         """Ask the session's strategy for a trajectory from the current pose, then apply the
         strategy's update; a strategy that raises leaves the session as it was."""
+        return self.plan_outcome(params, return_beams, stop).result
+
+    def plan_outcome(self, params: PlanParams, return_beams: bool = False, stop: StopSignal | None = None) -> PlanOutcome:
+        """:meth:`plan`, returning the update it applied too (for the journal)."""
         if self.current_pose is None:
             raise ServiceError(
                 ErrorCode.FAILED_PRECONDITION, "plan needs at least one observe: the current pose is unknown"
             )
-        outcome = self.strategy(self.view(), params, return_beams)
+        outcome = self.strategy(self.view(stop), params, return_beams)
         self.apply(outcome.update)
-        return outcome.result
+        return outcome
 
     def apply(self, update: PlanUpdate) -> None:
         """The one place a plan changes the session: the generator's draws, the reference of
@@ -258,3 +266,78 @@ class SessionState:
             index = torch.linspace(0, len(points) - 1, max_points, device=points.device).round().long()
             points = points[index]
         return points.cpu().numpy()
+
+    STATE_FORMAT = 1
+    """Version of :meth:`state_dict`'s layout; a snapshot of another version is refused."""
+
+    def state_dict(self) -> dict:
+        """Everything frames and plans changed, as CPU tensors and plain values (``torch.save`` with
+        ``weights_only`` loads it back). What the session was created with (id, spec, strategy,
+        device, the occupancy model's kind and weights) is not in it: it comes from the session's
+        creation. Like torch's, it shares the tensors of a CPU session, which the next frame updates
+        in place: save or copy it before the session changes."""
+        return {
+            "format": self.STATE_FORMAT,
+            "map": self.map.state_dict(),
+            "proxies": self.proxies.state_dict(),
+            "occupancy": self.occupancy.state_dict(),
+            "camera_poses": torch.from_numpy(np.array(self.camera_poses, dtype=np.float64).reshape(-1, 4, 4)),
+            "refused_segments": [_refusal_state(r) for r in self.refused_segments],
+            "last_plan": None if self._last_plan is None else [torch.from_numpy(np.array(p, dtype=np.float64))
+                                                               for p in self._last_plan],
+            "first_plan_gain": self.first_plan_gain,
+            "frames_since_translation": self.frames_since_translation,
+            "reports_move": self.reports_move,
+            "last_seq": self.last_seq,
+            "recent_seqs": torch.tensor(list(self._recent_order), dtype=torch.int64),
+            "n_plans": self.n_plans,
+            "rng_state": self.rng.bit_generator.state,
+            "created_at": self.created_at,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Take the state of :meth:`state_dict` (of a session created with the same spec), onto this
+        session's device. Meant for a fresh session (a restore): on error it is reset, never left
+        half loaded."""
+        if state.get("format") != self.STATE_FORMAT:
+            raise ValueError(f"session state format {state.get('format')!r}; this planner reads {self.STATE_FORMAT}")
+        try:
+            self._load_state(state)
+        except Exception:
+            self.reset()
+            raise
+
+    def _load_state(self, state: dict) -> None:
+        self.reset()
+        self.map.load_state_dict(state["map"])
+        self.proxies.load_state_dict(state["proxies"])
+        self.occupancy.load_state_dict(state["occupancy"], self.proxies)
+        self.camera_poses = [pose.numpy().copy() for pose in state["camera_poses"]]
+        self.refused_segments = [_refusal_from_state(r) for r in state["refused_segments"]]
+        last_plan = state["last_plan"]
+        self._last_plan = None if last_plan is None else (last_plan[0].numpy().copy(), last_plan[1].numpy().copy())
+        self.first_plan_gain = state["first_plan_gain"]
+        self.frames_since_translation = int(state["frames_since_translation"])
+        self.reports_move = bool(state["reports_move"])
+        self.last_seq = state["last_seq"]
+        self._recent_order = deque(int(s) for s in state["recent_seqs"].tolist())
+        self._recent_seqs = set(self._recent_order)
+        self.n_plans = int(state["n_plans"])
+        self.rng.bit_generator.state = state["rng_state"]
+        self.created_at = float(state["created_at"])
+
+
+def _refusal_state(refusal: Refusal) -> dict:
+    def tensor(v):
+        return None if v is None else torch.from_numpy(np.array(v, dtype=np.float64))
+
+    return {"start": tensor(refusal.start), "target": tensor(refusal.target),
+            "travelled": None if refusal.travelled is None else float(refusal.travelled),
+            "contact": tensor(refusal.contact)}
+
+
+def _refusal_from_state(state: dict) -> Refusal:
+    def array(v):
+        return None if v is None else v.numpy().copy()
+
+    return Refusal(array(state["start"]), array(state["target"]), state["travelled"], array(state["contact"]))

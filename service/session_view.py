@@ -9,12 +9,14 @@ the view, and a journal that records the updates can replay a session exactly.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+import time
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Callable
 
 import numpy as np
 
-from magician.schemas import PlanParams, PlanResult, SessionSpec
+from magician.schemas import PlanParams, PlanResult, PlanStatus, SessionSpec
 
 if TYPE_CHECKING:
     from .collision import Refusal
@@ -24,6 +26,40 @@ if TYPE_CHECKING:
 
 Segment = tuple[np.ndarray, np.ndarray]
 """(start, end) camera centres of a move, [3] float64 each."""
+
+
+class StopSignal:
+    """The deadline and the cancellation of one plan call, polled by the search between depths, so
+    that a plan past its budget (or cancelled) returns the best trajectory found so far.
+
+    ``deadline_s`` counts from :meth:`start` (the moment the plan begins computing, not when it was
+    queued); ``None`` never expires. :meth:`cancel` may be called from any thread.
+    """
+
+    def __init__(self, deadline_s: float | None = None):
+        self.deadline_s = deadline_s
+        self._until: float | None = None
+        self._cancelled = threading.Event()
+
+    def start(self) -> "StopSignal":
+        if self.deadline_s is not None and self._until is None:
+            self._until = time.monotonic() + self.deadline_s
+        return self
+
+    def cancel(self) -> None:
+        self._cancelled.set()
+
+    @property
+    def cancelled(self) -> bool:
+        return self._cancelled.is_set()
+
+    def status(self) -> PlanStatus | None:
+        """``CANCELLED``, ``DEADLINE`` or ``None`` (go on)."""
+        if self._cancelled.is_set():
+            return PlanStatus.CANCELLED
+        if self._until is not None and time.monotonic() >= self._until:
+            return PlanStatus.DEADLINE
+        return None
 
 
 @dataclass(frozen=True)
@@ -48,6 +84,8 @@ class SessionView:
     frames_since_translation: int = 0
     """Frames integrated since the robot last translated (0: the last frame came after a
     translation, or is the first): what trap detection counts."""
+    stop: StopSignal = field(default_factory=StopSignal)
+    """The plan's deadline and cancellation: long searches poll it and return what they have."""
 
     @property
     def current_pose(self) -> np.ndarray:

@@ -15,7 +15,7 @@ import numpy as np
 
 from magician.schemas import Beam, PlanParams, PlanStats, PlanStatus
 
-from .frontier import frontier_path, frontier_reach
+from .frontier import frontier_reach, frontier_search
 from .gaussians import build_gaussians
 from .pipeline import collision_checker, plan_beam_search, root_exits
 from .plan_reply import plan_outcome, visited_keys
@@ -86,31 +86,28 @@ def plan_frontier(view: SessionView, params: PlanParams, return_beams: bool = Fa
     checker = collision_checker(view, gaussians)
     t_map = time.perf_counter()
     visited = visited_keys(space, view.camera_poses)
-    status, states, actions, n_frontier = frontier_path(
+    search = frontier_search(
         space, space.snap(view.current_pose), view.proxies, checker, view.spec.planning_camera,
         frontier_reach(space, view.spec.sensor_range), visited,
         np.array([pose[:3, 3] for pose in view.camera_poses]),
     )
-    states, actions = states[: params.horizon], actions[: params.horizon]
+    states, actions = search.states[: params.horizon], search.actions[: params.horizon]
     poses = [space.pose(s) for s in states]
     elapsed = time.perf_counter() - start
     stats = PlanStats(time_s=elapsed, stage_times_s={"map": t_map - start, "search": elapsed - (t_map - start)},
-                      n_gaussians=len(gaussians), n_candidates=n_frontier)
+                      n_gaussians=len(gaussians), n_candidates=search.n_frontier)
     gains = [0.0] * len(actions)
     exits = root_exits(view, checker)
     if exits.n_moves and not exits.n_free:
         return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE,
                             reason=exits.blocked_reason(view.collision_radius, rotations=bool(actions)))
-    if status == "explored":
-        reason = ("no frontier left between seen-free and unknown space" if n_frontier == 0 else
-                  f"{n_frontier} frontier points left, but no reachable pose the robot has not been at sees one")
-        return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.EXPLORED, reason=reason)
-    if status == "no_free_move":
+    if search.status == "explored":
+        return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.EXPLORED, reason=search.reason)
+    if search.status == "no_free_move":
         return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE,
-                            reason="every translation from here passes too close to a mapped obstacle")
+                            reason=search.reason)
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
-    return plan_outcome(view, params, poses, actions, gains, stats,
-                        reason=f"nearest of {n_frontier} frontier points is {len(actions)} moves away", beams=beams)
+    return plan_outcome(view, params, poses, actions, gains, stats, reason=search.reason, beams=beams)
 
 
 STRATEGIES: dict[str, Strategy] = {

@@ -130,6 +130,32 @@ class SurfaceMap:
         self._update_thinned(new_keys, new_points)
         return int(accepted.numel())
 
+    def state_dict(self) -> dict:
+        """The stored points (CPU) and the voxel sizes of the thinned caches; the keys and caches are
+        recomputed on load (exactly: a key is a function of its point, the cache of the map)."""
+        return {
+            "voxel_size": self.voxel_size,
+            "max_points_per_voxel": self.max_points_per_voxel,
+            "origin": self.origin.cpu().tolist(),
+            "points": self._points.cpu(),
+            "thinned_voxels": list(self._thinned),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        """Replace the stored points with those of :meth:`state_dict` (a map of the same layout)."""
+        layout = (float(state["voxel_size"]), int(state["max_points_per_voxel"]), [float(v) for v in state["origin"]])
+        mine = (self.voxel_size, self.max_points_per_voxel, self.origin.cpu().tolist())
+        if layout != mine:
+            raise ValueError(f"surface map state has (voxel_size, max_points_per_voxel, origin) {layout}; "
+                             f"this map has {mine}")
+        points = torch.as_tensor(state["points"], dtype=torch.float32).to(self.device).reshape(-1, 3)
+        keys = self.voxel_keys(points)
+        if keys.numel() > 1 and not bool((keys[1:] >= keys[:-1]).all()):
+            raise ValueError("surface map state: points are not grouped by voxel in key order")
+        self._points, self._keys, self._thinned = points, keys, {}
+        for voxel in state["thinned_voxels"]:
+            self.thinned(voxel)
+
     def thinned(self, voxel: float) -> torch.Tensor:
         """One stored point per cubic cell of ``voxel`` metres (cells anchored at the map origin):
         the cell's first point in map order, [K, 3], ordered by cell.

@@ -187,13 +187,24 @@ def _context(good_session) -> dict:
     return {"session_id": good_session.id, "spec": good_session.spec.model_dump(mode="python")}
 
 
+def with_token(payload: bytes | None, token: str) -> bytes | None:
+    """``payload`` with the session's token added when it is a map: the cases test what comes after
+    the token check (those that fail before it, garbage bytes or a wrong version, are unaffected)."""
+    try:
+        body = unpack(payload) if payload else None
+    except Exception:
+        return payload
+    return pk({**body, "token": token}) if isinstance(body, dict) else payload
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_bad_request_gets_its_error_code_and_harms_nothing(case, client, good_session):
     planner = client.planner
     key = session_key(planner, good_session.id, case.procedure) if case.on_session else procedure_key(planner, case.procedure)
     frames_before = good_session.state().n_frames
 
-    ok, body = raw_call(client.zenoh_session, key, case.payload(_context(good_session)))
+    payload = case.payload(_context(good_session))
+    ok, body = raw_call(client.zenoh_session, key, with_token(payload, good_session.token) if case.on_session else payload)
 
     assert not ok, body
     assert body["code"] == case.code.value, body
@@ -205,7 +216,8 @@ def test_bad_request_gets_its_error_code_and_harms_nothing(case, client, good_se
 def test_unknown_session_is_not_found(client):
     ok, body = raw_call(client.zenoh_session, session_key(client.planner, "ghost", "state"), pk({}))
     assert not ok and body["code"] == "not_found"
-    assert "ghost" in body["message"] and body["details"] == {"session_id": "ghost"}
+    assert "ghost" in body["message"] and body["details"]["session_id"] == "ghost"
+    assert body["details"]["boot_id"] == client.health().boot_id and "restarted" in body["message"]
 
 
 def test_version_mismatch_details_give_expected_and_got(client, good_session):
@@ -217,7 +229,7 @@ def test_version_mismatch_details_give_expected_and_got(client, good_session):
 
 def test_validation_errors_are_listed_in_details(client, good_session):
     ok, body = raw_call(client.zenoh_session, session_key(client.planner, good_session.id, "observe"),
-                        pk({"protocol_version": PROTOCOL_VERSION}))
+                        pk({"protocol_version": PROTOCOL_VERSION, "token": good_session.token}))
     assert not ok
     assert {e["loc"] for e in body["details"]["errors"]} == {"seq", "depth", "pose"}
 
@@ -263,17 +275,20 @@ def test_failing_strategy_is_internal_and_leaves_the_session_as_it_was(small_spe
 
     spec = small_spec()
     dispatcher = Dispatcher("inproc", "cpu", strategies={**STRATEGIES, "random": flaky})
-    sid = _ok(dispatcher, procedure_key("inproc", "create_session"), CreateSessionRequest(spec=spec))["session_id"]
+    created = _ok(dispatcher, procedure_key("inproc", "create_session"), CreateSessionRequest(spec=spec))
+    sid, token = created["session_id"], created["token"]
     depth, pose = frame(spec)
-    _ok(dispatcher, session_key("inproc", sid, "observe"), ObserveRequest(seq=0, depth=depth, pose=pose))
+    _ok(dispatcher, session_key("inproc", sid, "observe"), ObserveRequest(token=token, seq=0, depth=depth, pose=pose))
     plan_key = session_key("inproc", sid, "plan")
-    ok, raw = dispatcher.handle(plan_key, pack(PlanRequest()))
+    ok, raw = dispatcher.handle(plan_key, pack(PlanRequest(token=token)))
     assert not ok and unpack(raw)["code"] == "internal" and "strategy bug" in unpack(raw)["message"]
     failing[0] = False
 
-    plan = _ok(dispatcher, plan_key, PlanRequest())
+    plan = _ok(dispatcher, plan_key, PlanRequest(token=token))
     assert plan["plan_index"] == 0  # the failed plan was not counted
 
-    fresh = _ok(dispatcher, procedure_key("inproc", "create_session"), CreateSessionRequest(spec=spec))["session_id"]
-    _ok(dispatcher, session_key("inproc", fresh, "observe"), ObserveRequest(seq=0, depth=depth, pose=pose))
-    assert _ok(dispatcher, session_key("inproc", fresh, "plan"), PlanRequest())["actions"] == plan["actions"]
+    fresh = _ok(dispatcher, procedure_key("inproc", "create_session"), CreateSessionRequest(spec=spec))
+    _ok(dispatcher, session_key("inproc", fresh["session_id"], "observe"),
+        ObserveRequest(token=fresh["token"], seq=0, depth=depth, pose=pose))
+    again = _ok(dispatcher, session_key("inproc", fresh["session_id"], "plan"), PlanRequest(token=fresh["token"]))
+    assert again["actions"] == plan["actions"]

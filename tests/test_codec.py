@@ -160,7 +160,7 @@ MODELS = [
     HealthReply(planner="p", version="1", device="cpu", n_sessions=2, uptime_s=1.5, strategies=["random"]),
     CreateSessionRequest(spec=SPEC, session_id="abc"),
     CreateSessionRequest(spec=PLANAR_SPEC),
-    CreateSessionReply(session_id="abc", spec=SPEC),
+    CreateSessionReply(session_id="abc", spec=SPEC, token="t" * 32),
     ListSessionsRequest(),
     ListSessionsReply(sessions=[SessionInfo(session_id="a", strategy="random", label="", n_frames=1, n_plans=0, created_at=1.0)]),
     ObserveRequest(seq=3, depth=DEPTH, pose=POSE, intrinsics=INTR, timestamp=2.5),

@@ -194,12 +194,12 @@ def test_attach_to_existing_session_continues_its_seq(client, small_spec, frame)
     spec = small_spec()
     with client.create_session(spec) as session:
         session.observe(*frame(spec), seq=11)
-        attached = client.session(session.id)
+        attached = client.session(session.id, session.token)
         assert attached.spec == spec and attached.next_seq == 12
         reply = attached.observe(*frame(spec, 6.0))
         assert reply.seq == 12 and reply.integrated
     with pytest.raises(SessionNotFound):
-        client.session("no-such-session")
+        client.session("no-such-session", "x")
 
 
 def test_client_refuses_an_invalid_request_before_sending(client, small_spec, frame):

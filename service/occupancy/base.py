@@ -49,6 +49,10 @@ class OccupancyModel(Protocol):
 
     def reset(self) -> None: ...
 
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict, proxies: ProxyPoints) -> None: ...
+
 
 def seen_uncarved(proxies: ProxyPoints) -> torch.Tensor:
     """[P] bool: the points a model predicts (and is judged on): in view at least once, not carved,
@@ -100,6 +104,30 @@ class OccupancyBase:
         latency benchmark that replans on one frame must time)."""
         self._cache = None
 
+    def state_dict(self) -> dict:
+        """What the model learnt of its session: whether it is bound (it has seen a frame since the
+        last reset) plus a subclass's :meth:`extra_state`. The cached prediction is not saved: it
+        is recomputed, identically, from the proxies."""
+        return {"name": self.name, "bound": self._bound is not None, **self.extra_state()}
+
+    def load_state_dict(self, state: dict, proxies: ProxyPoints) -> None:
+        """Take :meth:`state_dict`'s state, bound (if it was) to ``proxies``: the session's own, with
+        their state already loaded."""
+        if state["name"] != self.name:
+            raise ValueError(f"occupancy state is of model {state['name']!r}; this model is {self.name!r}")
+        self.reset()
+        if state["bound"]:
+            self.load_extra_state(state, proxies)
+            self._bound = proxies
+
+    # Hooks.
+    def extra_state(self) -> dict:
+        """A subclass's per-session state (tensors on the CPU, plain values)."""
+        return {}
+
+    def load_extra_state(self, state: dict, proxies: ProxyPoints) -> None:
+        """Restore :meth:`extra_state` (called only for a bound model)."""
+
     def predict(self, proxies: ProxyPoints) -> torch.Tensor:
         if proxies is self._bound and self._cache is not None:
             return self._cache
@@ -108,7 +136,6 @@ class OccupancyBase:
             self._cache = occupancy
         return occupancy
 
-    # Hooks.
     def rebuild(self, proxies: ProxyPoints) -> None:
         """Recompute any per-point state from ``proxies`` (the first frame, or after a reset)."""
 

@@ -79,6 +79,22 @@ class FeatureGrid:
             self.rows[index] = point_features(proxies, index)
         return int(len(index))
 
+    def state_dict(self) -> dict:
+        """The rows as they are (not recomputed on load: the incremental rows equal a recomputation
+        only to rounding, and the next prediction must be exactly the uninterrupted one)."""
+        return {"shape": list(self.shape), "rows": self.rows.cpu()}
+
+    @classmethod
+    def from_state_dict(cls, state: dict, device: torch.device | str) -> "FeatureGrid":
+        grid = cls.__new__(cls)
+        grid.shape = tuple(int(n) for n in state["shape"])
+        rows = state["rows"]
+        expected = (math.prod(grid.shape), len(CHANNELS))
+        if tuple(rows.shape) != expected or rows.dtype != torch.float32:
+            raise ValueError(f"feature grid state: rows {rows.dtype} {list(rows.shape)}, expected float32 {list(expected)}")
+        grid.rows = rows.to(device, copy=True)  # a copy: update() writes rows in place
+        return grid
+
     def volume(self) -> torch.Tensor:
         """[C, nx, ny, nz] float32 (a copy the network may keep)."""
         return self.rows.t().reshape(len(CHANNELS), *self.shape).contiguous()

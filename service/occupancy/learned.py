@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import functools
+import logging
 import pickle
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +23,8 @@ from ..proxies import ProxyPoints
 from .base import ObservedFrame, OccupancyBase
 from .features import CHANNELS, FEATURE_VERSION, FeatureGrid
 from .network import OccupancyUNet
+
+log = logging.getLogger("magician.service")
 
 SHIPPED_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 DEFAULT_WEIGHTS = "unet_v1"
@@ -153,6 +156,21 @@ class LearnedOccupancy(OccupancyBase):
     def reset(self) -> None:
         super().reset()
         self._grid = None
+
+    def extra_state(self) -> dict:
+        return {"weights": self.weights.name, "grid": None if self._grid is None else self._grid.state_dict()}
+
+    def load_extra_state(self, state: dict, proxies: ProxyPoints) -> None:
+        if state["weights"] != self.weights.name:
+            log.warning("occupancy state was saved with weights %r, the model now has %r: its predictions "
+                        "will differ from the saved session's", state["weights"], self.weights.name)
+        if state["grid"] is None:
+            raise ValueError("learned occupancy state: bound to a session but without its feature grid")
+        grid = FeatureGrid.from_state_dict(state["grid"], proxies.device)
+        if grid.shape != proxies.lattice_shape:
+            raise ValueError(f"feature grid state is for a lattice of shape {list(grid.shape)}; "
+                             f"the proxies fill {list(proxies.lattice_shape)}")
+        self._grid = grid
 
     def raw(self, proxies: ProxyPoints) -> torch.Tensor:
         grid = self._grid if proxies is self._bound and self._grid is not None else FeatureGrid(proxies)

@@ -30,7 +30,7 @@ from .config import (
     parse_sweep,
     plan_runs,
 )
-from .connection import PlannerConnection
+from .connection import PlannerConnection, PoolConnection
 from .report import INDEX_FILE, TABLES_FILE
 from .runner import BenchScenes, Terminated, duration_text, rebuild_report, run_bench
 
@@ -59,11 +59,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
                         help="also run NAME at each value, others at the suite's settings (repeatable; see below)")
     target = parser.add_mutually_exclusive_group()
-    target.add_argument("--connect", default=None, metavar="ENDPOINT",
-                        help="use a running daemon at this Zenoh endpoint instead of starting one")
+    target.add_argument("--connect", default=None, metavar="ENDPOINT", action="append",
+                        help="use a running daemon at this Zenoh endpoint instead of starting one (repeatable with "
+                        "--pool: every planner reachable there)")
     target.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"),
                         help="device of the daemon magician-bench starts (default: %(default)s)")
-    parser.add_argument("--planner", default=None, help="planner name of the daemon (default: 'default' with --connect)")
+    parser.add_argument("--planner", default=None, help="planner name of the daemon (default: 'default' with --connect); "
+                        "with --pool, a comma-separated list of names (default: every planner that announces itself)")
+    parser.add_argument("--pool", action="store_true",
+                        help="run over every alive planner at the --connect endpoint(s) (magician.client.PlannerPool): "
+                        "each episode's session goes to the least-loaded one")
+    parser.add_argument("--parallel", type=int, default=None, metavar="N",
+                        help="episodes at once (default: 1; with --pool, one per alive planner); each is a simulator "
+                        "process thread of its own, so leave this machine a core per episode")
     parser.add_argument("--daemon-threads", type=int, default=None, metavar="N",
                         help="torch threads of the daemon magician-bench starts (OMP_NUM_THREADS; default: the "
                         "environment's, else the daemon's own default of 1, which was 1.1x faster end to end than 2 "
@@ -130,13 +138,6 @@ def _main(args) -> int:
             if not set(SWEEPS[name].strategies) & set(suite.strategies):
                 raise BenchConfigError(f"--sweep {name} applies to {', '.join(SWEEPS[name].strategies)}, "
                                        "none of which is among the strategies")
-        if args.planner is not None:
-            from magician.schemas.keys import check_name
-
-            try:
-                check_name(args.planner)
-            except ValueError as exc:
-                raise BenchConfigError(str(exc)) from None
         runs = plan_runs(suite, args.seed, sweeps)
         scenes = BenchScenes(args.seed, out_dir, args.cache_dir, suite.novel_views, suite.novel_candidates,
                              novel_views=not args.no_novel_views, progress=not args.no_progress)
@@ -151,9 +152,30 @@ def _main(args) -> int:
             raise BenchConfigError(f"--plan-timeout must be positive, got {args.plan_timeout}")
         if args.daemon_threads is not None and (args.connect or args.daemon_threads < 1):
             raise BenchConfigError("--daemon-threads wants N >= 1 and applies only to the daemon magician-bench starts")
-        with PlannerConnection(args.connect, args.planner, args.device, out_dir, threads=args.daemon_threads) as connection:
+        if args.parallel is not None and args.parallel < 1:
+            raise BenchConfigError(f"--parallel must be at least 1, got {args.parallel}")
+        if args.pool:
+            if not args.connect:
+                raise BenchConfigError("--pool needs --connect ENDPOINT (repeatable): where the planners are")
+            connection = PoolConnection(args.connect, args.planner.split(",") if args.planner else None)
+            parallel = args.parallel or len(connection.alive())
+            print(f"[bench] pool: {', '.join(connection.alive())}; {parallel} episode(s) at once")
+        else:
+            if args.connect and len(args.connect) > 1:
+                raise BenchConfigError("several --connect endpoints need --pool")
+            if args.planner is not None:
+                from magician.schemas.keys import check_name
+
+                try:
+                    check_name(args.planner)
+                except ValueError as exc:
+                    raise BenchConfigError(str(exc)) from None
+            connection = PlannerConnection(args.connect[0] if args.connect else None, args.planner, args.device,
+                                           out_dir, threads=args.daemon_threads)
+            parallel = args.parallel or 1
+        with connection:
             outcome = run_bench(suite, runs, out_dir, connection, scenes, plan_timeout=args.plan_timeout,
-                                progress=not args.no_progress)
+                                progress=not args.no_progress, parallel=parallel)
         if outcome.interrupted:
             return 143 if outcome.interrupted == "SIGTERM" else 130
         print(f"[bench] {outcome.finished} runs finished, {outcome.failed} failed, {outcome.skipped} skipped "

@@ -52,7 +52,8 @@ class PlannerConnection:
                 env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
             self.process = start_daemon(endpoint, self.planner, self.device, log, env=env)
             self.starts += 1
-        client = PlannerClient(connect=endpoint, planner=self.planner)
+        # A daemon of ours that dies comes back empty (no --state-dir): retrying would only wait.
+        client = PlannerClient(connect=endpoint, planner=self.planner, retry_s=0.0 if self.owns_daemon else 30.0)
         try:
             # in steps, so that a daemon of ours that exits at once is reported at once
             wait_until_ready(client, self.ready_timeout, self.process if self.owns_daemon else None)
@@ -84,6 +85,47 @@ class PlannerConnection:
             self.process = None
 
     def __enter__(self) -> "PlannerConnection":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class PoolConnection:
+    """``--pool``: every planner alive at the ``--connect`` endpoints, through one
+    :class:`~magician.client.PlannerPool`; each episode's session goes to the least-loaded planner."""
+
+    owns_daemon = False
+    threads = None
+
+    def __init__(self, connect: list[str], planners: Optional[list[str]], ready_timeout: float = 60.0):
+        self.connect, self.planners, self.ready_timeout = connect, planners, ready_timeout
+        self._pool = None
+        self.health = None
+
+    def client(self):
+        from magician.client import PlannerPool, PlannerUnavailable
+
+        if self._pool is None:
+            pool = PlannerPool(self.connect, planners=self.planners)
+            try:
+                alive = pool.wait_for(len(self.planners) if self.planners else 1, timeout=self.ready_timeout)
+                self.health = pool.client(alive[0]).health(timeout=10.0)
+            except PlannerUnavailable as exc:
+                pool.close()
+                raise BenchError(f"--pool: {exc}") from None
+            self._pool = pool
+        return self._pool
+
+    def alive(self) -> list[str]:
+        return self.client().alive()
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
+
+    def __enter__(self) -> "PoolConnection":
         return self
 
     def __exit__(self, *exc) -> None:

@@ -23,7 +23,8 @@ import time
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Iterable, Optional, Sequence
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from typing import Iterable, Iterator, Optional, Sequence
 
 import numpy as np
 
@@ -263,9 +264,31 @@ class BenchOutcome:
     interrupted: Optional[str] = None  # "SIGINT" or "SIGTERM"
 
 
+def _executed(pending: Sequence[Run], suite: Suite, scenes: BenchScenes, connection, plan_timeout: float,
+              parallel: int) -> Iterator[tuple[Run, dict]]:
+    """``(run, row)`` of every pending run, in the order they finish: one after the other, or
+    ``parallel`` at once (each episode is a simulator of its own talking to the planner pool)."""
+    if parallel <= 1:
+        for run in pending:
+            yield run, execute_run(run, suite, scenes, connection, plan_timeout)
+        return
+    for name in dict.fromkeys(run.scene for run in pending):  # the scene caches fill here, not in the threads
+        scenes.ground_truth(name)
+        scenes.novel_views(name)
+    with ThreadPoolExecutor(parallel, thread_name_prefix="bench-run") as pool:
+        futures = {pool.submit(execute_run, run, suite, scenes, connection, plan_timeout): run for run in pending}
+        try:
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+        finally:
+            for future in futures:
+                future.cancel()
+
+
 def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: PlannerConnection, scenes: BenchScenes,
-              plan_timeout: float = 300.0, progress: bool = True, log=print) -> BenchOutcome:
-    """Run every ``run`` not yet in ``out_dir/results.jsonl`` and rewrite the report after each.
+              plan_timeout: float = 300.0, progress: bool = True, log=print, parallel: int = 1) -> BenchOutcome:
+    """Run every ``run`` not yet in ``out_dir/results.jsonl`` and rewrite the report after each;
+    ``parallel`` runs at once (with a planner pool).
 
     Ctrl-C stops after writing what finished (the caller's ``connection`` stops the daemon)."""
     from tqdm import tqdm
@@ -286,6 +309,7 @@ def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: Plan
     def announce(left: list[Run]) -> None:
         """Print the estimate once it exists, and again once every scene has run (more exact)."""
         seconds = estimate.remaining_s(left, names)
+        seconds = None if seconds is None else seconds / parallel  # episodes overlap; the planners scale them
         every_scene = set(names.values()) <= estimate.measured_scenes()
         stage = "every scene" if every_scene else "first"
         if seconds is None or not left or stage in announced:
@@ -308,9 +332,10 @@ def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: Plan
     finished = failed = 0
     bar = tqdm(total=len(runs), initial=skipped, disable=not progress, unit="run", dynamic_ncols=True)
     try:
-        for i, run in enumerate(pending):
+        left = list(pending)
+        for run, row in _executed(pending, suite, scenes, connection, plan_timeout, parallel):
             bar.set_description(run.label())
-            row = execute_run(run, suite, scenes, connection, plan_timeout)
+            left.remove(run)
             store.append(row)
             estimate.add(row)
             if row.get("error"):
@@ -322,10 +347,9 @@ def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: Plan
             write_report(out_dir, store.rows, scene_of=scene_of, only_scenes=[names[run.scene]],
                                 notes=suite_notes(store.rows))
             report_s.append(time.perf_counter() - t_report)
-            left = list(pending[i + 1:])
             seconds = estimate.remaining_s(left, names)
             if seconds is not None:
-                bar.set_postfix_str(f"left ≈ {duration_text(seconds)}")
+                bar.set_postfix_str(f"left ≈ {duration_text(seconds / parallel)}")
             announce(left)
             bar.update(1)
     except KeyboardInterrupt as exc:
