@@ -99,8 +99,8 @@ def fill_map(state: SessionState, meter: PeakMeter, target: int, seed: int = 0) 
     bounds, v = state.spec.bounds, state.map.voxel_size
     lo, extent = np.asarray(bounds.min), np.asarray(bounds.extent)
     nx, ny = (max(1, int(e // v)) for e in extent[:2])
-    layers = math.ceil((MAX_MAP_POINTS - len(state.map)) / (MAX_POINTS_PER_VOXEL * nx * ny)) + 1
-    rng = np.random.default_rng(seed)  # another seed, other points: a second fill lands in the same voxels
+    layers = math.ceil(MAX_MAP_POINTS / (MAX_POINTS_PER_VOXEL * nx * ny)) + 1  # a slab that holds a full map
+    rng = np.random.default_rng(seed)  # a second fill (another seed) passes the full layers, then fills on
     calls, layer = 0, 0
     while len(state.map) < target and layer < layers + 8:
         ix, iy = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")

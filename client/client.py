@@ -158,7 +158,8 @@ class PlannerClient:
         except BaseException:
             self._zenoh.close()
             raise
-        threading.Thread(target=self._watch_liveliness, name="magician-liveliness", daemon=True).start()
+        self._watcher = threading.Thread(target=self._watch_liveliness, name="magician-liveliness", daemon=True)
+        self._watcher.start()
 
     # ------------------------------------------------------------------ connection
 
@@ -194,6 +195,9 @@ class PlannerClient:
             self._liveliness.undeclare()
         finally:
             self._zenoh.close()
+            # A daemon thread still inside Zenoh when the interpreter exits aborts the process
+            # ("FATAL: exception not rethrown"): let it leave first.
+            self._watcher.join(timeout=2.0)
 
     def __enter__(self) -> "PlannerClient":
         return self

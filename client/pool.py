@@ -68,6 +68,8 @@ class PlannerPool:
         self._client_args: dict[str, Any] = dict(connect=connect, timeout=timeout, retry_s=retry_s, mode=mode,
                                                  zenoh_config=zenoh_config)
         self._clients: dict[str, PlannerClient] = {}
+        self._clients_lock = threading.Lock()  # sessions are opened from several threads (magician-bench --pool)
+        self._placing = threading.Lock()  # one placement at a time: each sees the sessions placed before it
         self._alive: set[str] = set()
         self._changed = threading.Condition()
         config = zenoh_config if isinstance(zenoh_config, zenoh.Config) else (
@@ -78,7 +80,8 @@ class PlannerPool:
             raise PlannerUnavailable(f"cannot reach a Zenoh peer at {_endpoints(config)}: {exc}") from exc
         self._closed = False
         self._liveliness = self._zenoh.liveliness().declare_subscriber(ALIVE_ANY, history=True)
-        threading.Thread(target=self._watch, name="magician-pool-liveliness", daemon=True).start()
+        self._watcher = threading.Thread(target=self._watch, name="magician-pool-liveliness", daemon=True)
+        self._watcher.start()
 
     def _watch(self) -> None:
         for sample in self._liveliness:
@@ -108,9 +111,10 @@ class PlannerPool:
 
     def client(self, planner: str) -> PlannerClient:
         """The client of one planner (made on first use and kept)."""
-        if planner not in self._clients:
-            self._clients[planner] = PlannerClient(planner=planner, **self._client_args)
-        return self._clients[planner]
+        with self._clients_lock:
+            if planner not in self._clients:
+                self._clients[planner] = PlannerClient(planner=planner, **self._client_args)
+            return self._clients[planner]
 
     def loads(self) -> dict[str, MetricsReply]:
         """``metrics`` of every alive planner that answers (one that does not is left out)."""
@@ -134,7 +138,8 @@ class PlannerPool:
 
     def create_session(self, spec: SessionSpec, session_id: str | None = None, timeout: float | None = None) -> Session:
         """Open a session on the least-loaded planner; it stays there (``session.client.planner``)."""
-        return self.client(self.least_loaded()).create_session(spec, session_id=session_id, timeout=timeout)
+        with self._placing:
+            return self.client(self.least_loaded()).create_session(spec, session_id=session_id, timeout=timeout)
 
     # ------------------------------------------------------------------ lifetime
 
@@ -142,12 +147,15 @@ class PlannerPool:
         if self._closed:
             return
         self._closed = True
-        for client in self._clients.values():
+        with self._clients_lock:
+            clients = list(self._clients.values())
+        for client in clients:
             client.close()
         try:
             self._liveliness.undeclare()
         finally:
             self._zenoh.close()
+            self._watcher.join(timeout=2.0)  # see PlannerClient.close
 
     def __enter__(self) -> "PlannerPool":
         return self

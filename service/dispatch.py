@@ -67,7 +67,15 @@ from magician.schemas.json_schema import procedure_schemas
 from magician.schemas.keys import PLANNER_PROCEDURES, SESSION_PROCEDURES, check_name
 
 from . import __version__
-from .budget import check_limits, default_budget_bytes, estimate_plan, estimate_session, process_rss_bytes
+from .budget import (
+    SessionCost,
+    check_limits,
+    default_budget_bytes,
+    estimate_observe,
+    estimate_plan,
+    estimate_session,
+    process_rss_bytes,
+)
 from .errors import ServiceError
 from .journal import JournalStore, SessionJournal, restore
 from .occupancy import WeightsError, create_occupancy
@@ -88,8 +96,8 @@ class Hosted:
 
     state: SessionState
     token: str
-    cost: int
-    """estimated bytes (:func:`magician.service.budget.estimate_session`), reserved while it is open"""
+    cost: SessionCost
+    """estimated memory (:func:`magician.service.budget.estimate_session`), reserved while it is open"""
     journal: SessionJournal | None = None
     last_plan: tuple[str, bytes] | None = None
     """(request id, packed reply) of the last plan that had an id: a retry with it gets the same reply"""
@@ -138,13 +146,14 @@ class Dispatcher:
 
     def __init__(self, planner_name: str, device: torch.device | str, max_sessions: int = 64,
                  strategies: Mapping[str, Strategy] = STRATEGIES, weights_dirs: Sequence[str | Path] = (),
-                 memory_budget: int | None = None, journal: JournalStore | None = None):
+                 memory_budget: int | None = None, journal: JournalStore | None = None, workers: int = 1):
         self.planner = check_name(planner_name)
         self.strategies = dict(strategies)
         self.weights_dirs = [Path(d) for d in weights_dirs]  # searched before the shipped occupancy weights
         self.device = torch.device(device)
         self.max_sessions = max_sessions
-        self.memory_budget = memory_budget or default_budget_bytes()
+        self.memory_budget = memory_budget or default_budget_bytes(self.device)
+        self.workers = workers  # calls that run at once: the working sets the budget must hold together
         self.journal = journal
         self.boot_id = secrets.token_hex(8)
         self.zenoh_id = ""  # set by the server once its Zenoh session is open
@@ -382,7 +391,7 @@ class Dispatcher:
             except (OSError, ValueError) as exc:
                 raise ServiceError(ErrorCode.UNAVAILABLE, f"cannot journal the session in {self.journal.state_dir}: {exc}") from None
         with self._lock:
-            self.hosted[session_id] = Hosted(state, token, cost.total, journal)
+            self.hosted[session_id] = Hosted(state, token, cost, journal)
         log.info("session %s created (strategy %s, %s, %s)", session_id, spec.strategy, spec.action_space.kind,
                  cost.describe())
         return CreateSessionReply(session_id=session_id, spec=spec, token=token)
@@ -395,20 +404,24 @@ class Dispatcher:
                                {"occupancy": spec.planner.occupancy, "weights": spec.planner.occupancy_weights}) from None
         return SessionState(session_id, spec, self.device, self.strategies[spec.strategy], occupancy)
 
-    def _reserved(self) -> int:
+    def _reserved(self, extra: SessionCost | None = None) -> int:
+        """What the open sessions (and ``extra``) reserve: every one's resident memory, and the
+        working sets of as many calls as can run at once (the largest ones)."""
         with self._lock:
-            return sum(h.cost for h in self.hosted.values())
+            costs = [h.cost for h in self.hosted.values()] + ([extra] if extra is not None else [])
+        working = sorted((c.working for c in costs), reverse=True)[: self.workers]
+        return sum(c.resident for c in costs) + sum(working)
 
-    def _in_use(self) -> int:
+    def _in_use(self, extra: SessionCost | None = None) -> int:
         """Bytes the budget counts as taken: the sessions' reservations over what the process held
         before any, or the resident size if that is more (queued payloads, fragmentation)."""
-        return max(self._baseline_rss + self._reserved(), process_rss_bytes())
+        return max(self._baseline_rss + self._reserved(extra), process_rss_bytes())
 
     def _check_fits(self, spec: SessionSpec):
         check_limits(spec)
         cost = estimate_session(spec, self.device)
-        used = self._in_use()
-        if used + cost.total > self.memory_budget:
+        used, with_it = self._in_use(), self._in_use(cost)
+        if with_it > self.memory_budget:
             raise ServiceError(
                 ErrorCode.RESOURCE_EXHAUSTED,
                 f"the session would need about {_mb(cost.total)} ({cost.describe()}) but only "
@@ -420,6 +433,9 @@ class Dispatcher:
         return cost
 
     def observe(self, hosted: Hosted, request: ObserveRequest, admitted: Admitted):
+        # A frame may bring its own intrinsics, up to 8.4 MP: more than the sensor's the session reserved.
+        self._check_call(hosted, estimate_observe(hosted.state.spec, int(request.depth.size)), "this frame",
+                         "send smaller frames")
         reply = hosted.state.integrate(request)
         if reply.integrated:
             self._journal(hosted, lambda j: j.observe(admitted.payload or b""))
@@ -432,15 +448,8 @@ class Dispatcher:
             params = hosted.state.spec.params.merged(**request.overrides())
         except ValidationError as exc:
             raise _invalid(exc, "plan") from None
-        need = estimate_plan(hosted.state.spec, params, self.device)
-        free = self.memory_budget - self._in_use()
-        if need > free:
-            raise ServiceError(
-                ErrorCode.RESOURCE_EXHAUSTED,
-                f"this plan would need about {_mb(need)} of working memory but {_mb(max(0, free))} of the budget is "
-                "free; lower beam_width or horizon",
-                {"estimate_bytes": need, "free_bytes": free},
-            )
+        self._check_call(hosted, estimate_plan(hosted.state.spec, params, self.device), "this plan",
+                         "lower beam_width or horizon")
         stop = StopSignal(params.deadline_s).start()
         hosted.running = stop
         try:
@@ -451,6 +460,19 @@ class Dispatcher:
         hosted.last_plan = (request.request_id, packed) if request.request_id is not None else None
         self._journal(hosted, lambda j: j.plan(outcome.update, request.request_id, packed))
         return packed
+
+    def _check_call(self, hosted: Hosted, need: int, what: str, advice: str) -> None:
+        """Refuse a call whose working memory exceeds what the session reserved by more than the
+        budget has free."""
+        beyond = need - hosted.cost.working
+        free = self.memory_budget - self._in_use()
+        if beyond > free:
+            raise ServiceError(
+                ErrorCode.RESOURCE_EXHAUSTED,
+                f"{what} would need about {_mb(need)} of working memory, {_mb(beyond)} more than the session "
+                f"reserved, but {_mb(max(0, free))} of the budget is free; {advice}",
+                {"estimate_bytes": need, "reserved_bytes": hosted.cost.working, "free_bytes": free},
+            )
 
     def state(self, hosted: Hosted, request: StateRequest, admitted: Admitted) -> StateReply:
         session = hosted.state
@@ -511,7 +533,7 @@ class Dispatcher:
                 continue
             with self._lock:
                 self.hosted[recovered.session_id] = Hosted(state, recovered.header["token"],
-                                                           estimate_session(spec, self.device).total, journal, last_plan)
+                                                           estimate_session(spec, self.device), journal, last_plan)
             n += 1
             log.info("session %s restored: %d frames, %d plans", recovered.session_id, state.n_frames, state.n_plans)
         return n

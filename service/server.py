@@ -239,9 +239,10 @@ def run_server(
     """Serve until ``stop`` is set; set ``ready`` once the liveliness token is declared. Returns 0."""
     stop = stop or threading.Event()
     journal = JournalStore(config.state_dir, fsync=config.fsync) if config.state_dir else None
-    dispatcher = Dispatcher(config.planner, resolve_device(config.device), config.max_sessions,
-                            weights_dirs=config.occupancy_weights,
-                            memory_budget=config.max_memory or default_budget_bytes(), journal=journal)
+    device = resolve_device(config.device)
+    dispatcher = Dispatcher(config.planner, device, config.max_sessions, weights_dirs=config.occupancy_weights,
+                            memory_budget=config.max_memory or default_budget_bytes(device), journal=journal,
+                            workers=config.workers)
     restored = dispatcher.restore_sessions()
     if journal is not None:
         log.info("journal in %s (fsync %s): %d sessions restored", config.state_dir, config.fsync, restored)

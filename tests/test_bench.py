@@ -173,6 +173,28 @@ def test_the_bench_runs_against_a_daemon_given_by_connect(daemon, tmp_path, cach
     assert not (out / "service.log").exists(), "no daemon of its own"
 
 
+def test_pool_runs_the_episodes_over_every_alive_planner_at_once(spawn_daemon, tmp_path, cache):
+    from magician.client import PlannerClient
+
+    planners = [spawn_daemon("bench-pool-a"), spawn_daemon("bench-pool-b")]
+    out = tmp_path / "out"
+    done, _ = bench("--suite", "quick", "--scenes", "statue", "--strategies", "random", "--starts", "2", "--steps", "2",
+                    "--no-novel-views", "--pool", "--connect", planners[0].endpoint, "--connect", planners[1].endpoint,
+                    "--out", str(out), "--cache-dir", str(cache), "--no-progress")
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "pool: bench-pool-a, bench-pool-b; 2 episode(s) at once" in done.stdout
+    assert sorted((r["start"], r["error"]) for r in rows_of(out)) == [(0, None), (1, None)]
+    for d in planners:  # each planner had a session of its own
+        with PlannerClient(d.endpoint, planner=d.planner) as c:
+            c.wait_until_ready(10.0)
+            assert c.metrics().served.get("create_session", 0) == 1
+
+
+def test_pool_without_connect_is_a_clear_error(tmp_path):
+    done, _ = bench("--pool", "--out", str(tmp_path / "out"), "--no-progress")
+    assert done.returncode == 2 and "--pool needs --connect" in done.stderr
+
+
 def test_a_daemon_that_cannot_start_is_a_clear_error_with_its_log(tmp_path, cache):
     torch = pytest.importorskip("torch")
     if torch.cuda.is_available():

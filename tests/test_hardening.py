@@ -187,16 +187,21 @@ def test_payload_flood_is_refused_as_it_arrives_and_the_daemon_stays_within_budg
 
 
 def test_sessions_over_the_memory_budget_are_refused_with_the_figures(spawn_daemon, small_spec):
-    own = spawn_daemon("budget", "--max-memory", "1500M")
+    own = spawn_daemon("budget", "--max-memory", "3G")
     with PlannerClient(own.endpoint, planner=own.planner, timeout=60.0) as c:
         c.wait_until_ready(10.0)
-        heavy = small_spec(planner={"proxy_density": 64.0})
+        heavy = small_spec(planner={"proxy_density": 16.0})
+        opened = []
         with pytest.raises(ResourceExhausted) as refused:
             for _ in range(8):
-                c.create_session(heavy)
-        assert refused.value.details["estimate_bytes"] > 0 and refused.value.details["budget_bytes"] == 1500 * 2**20
-        assert "memory budget" in refused.value.message
-        assert c.metrics().memory_reserved_bytes <= 1500 * 2**20
+                opened.append(c.create_session(heavy))
+        assert 1 <= len(opened) < 8  # some fit, then the budget said no
+        assert refused.value.details["estimate_bytes"] > 0 and refused.value.details["budget_bytes"] == 3 * 2**30
+        assert "memory budget" in refused.value.message and "MiB" in refused.value.message
+        metrics = c.metrics()
+        assert metrics.memory_reserved_bytes <= 3 * 2**30 and metrics.n_sessions == len(opened)
+        opened[0].close()
+        opened.append(c.create_session(heavy))  # closing one frees its reservation
         assert c.health().status == "ok"
 
 
@@ -230,3 +235,41 @@ def test_sigterm_during_a_plan_replies_before_exit(spawn_daemon, small_spec, fra
         assert plan.error is None and plan.result.status.value == "cancelled"
         assert isinstance(queued.error, PlannerUnavailable)
         assert "shutting down" in str(queued.error)
+
+
+def test_past_the_queue_bound_requests_are_refused_at_once(spawn_daemon, small_spec, frame):
+    own = spawn_daemon("queue", "--max-queued-requests", "2")
+    spec = long_spec(small_spec)
+    with PlannerClient(own.endpoint, planner=own.planner, timeout=60.0, retry_s=0) as c:
+        c.wait_until_ready(10.0)
+        session = c.create_session(spec)
+        session.observe(*frame(spec))
+        calls = [Background(session.plan, timeout=60.0, deadline_s=3.0, **LONG)]
+        wait_running(c)
+        calls += [Background(session.plan, timeout=60.0, deadline_s=0.5, **LONG) for _ in range(4)]
+        for call in calls:
+            call.join()
+        refused = [call.error for call in calls if call.error is not None]
+        assert len(refused) == 2 and all(isinstance(e, ResourceExhausted) for e in refused)
+        assert "requests are already queued" in str(refused[0])
+        assert all(call.result.status.value == "deadline" for call in calls if call.error is None)
+
+
+def test_schema_procedure_serves_every_procedures_json_schema(client):
+    from magician.schemas import PROCEDURES
+
+    schemas = client.schema()
+    assert list(schemas) == list(PROCEDURES)
+    plan = schemas["plan"]["request"]
+    assert {"type": "number", "exclusiveMinimum": 0.0, "maximum": 3600.0} in plan["properties"]["deadline_s"]["anyOf"]
+    assert "token" in plan["properties"]
+
+
+def test_last_seq_is_the_highest_integrated_seq(client, small_spec, frame):
+    spec = small_spec()
+    with client.create_session(spec) as session:
+        session.observe(*frame(spec), seq=7)
+        session.observe(*frame(spec, 6.0), seq=3)  # late, out of order: integrated, but 7 stays the highest
+        state = session.state()
+        assert state.n_frames == 2 and state.last_seq == 7
+        assert client.session(session.id, session.token).next_seq == 8
