@@ -4,6 +4,9 @@
 # torch is installed FIRST and on its own: a bare `torch` requirement on a machine without torch
 # pulls a multi-GB CUDA build. MAGICIAN_TORCH selects what to install (default: the CPU build
 # torch==2.13.0); pyproject.toml accepts any torch>=2.4, so an existing install is kept.
+# Strict mode while it runs, then the caller's own options back: a shell that sources this file
+# by hand must not start exiting on the first failing command.
+_magician_caller_opts="$(set +o)"
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 venv="${MAGICIAN_VENV:-$root/.venv}"
@@ -29,3 +32,6 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     pip install -q -e "$root[dev]"
     echo "$want" > "$stamp"
 fi
+unset -f pip
+eval "$_magician_caller_opts"
+unset _magician_caller_opts
