@@ -24,6 +24,13 @@ from .version import PROTOCOL_VERSION
 MAX_DEPTH_PIXELS = 4096 * 2048
 """Largest depth frame accepted (8.4 MP); a bigger one is ``resource_exhausted``."""
 
+MAX_SENSOR_RANGE = 10_000.0
+"""Longest sensor range accepted, metres: beyond any depth camera or lidar (a 1e300 range made the
+frontier reach and the carving loops meaningless)."""
+
+MAX_CLEARANCE = 1_000.0
+"""Largest collision radius accepted, metres: larger than any scene, so every move would be blocked."""
+
 PLANNING_SCALE = 0.125
 """Default planning resolution relative to the sensor's."""
 
@@ -113,7 +120,8 @@ class PlannerOptions(WireModel):
         default=1.0, gt=0.0, le=64.0, description="proxy points relative to the planner's default count (Table 9 sweeps 0.5-4)"
     )
     collision_radius: Optional[float] = Field(
-        default=None, gt=0.0, description="clearance of planned moves from mapped obstacles, metres; default: the proxy spacing"
+        default=None, gt=0.0, le=MAX_CLEARANCE,
+        description="clearance of planned moves from mapped obstacles, metres; default: the proxy spacing",
     )
     occupancy: str = Field(
         default="geometric", description=f"occupancy model of the proxy points: one of {', '.join(OCCUPANCY_MODELS)}"
@@ -149,7 +157,7 @@ class SessionSpec(WireModel):
     planning_intrinsics: Optional[Intrinsics] = Field(
         default=None, description="intrinsics of planning renders; default: the sensor's at 1/8 resolution"
     )
-    sensor_range: float = Field(default=40.0, gt=0.0, description="depth beyond this is ignored, metres")
+    sensor_range: float = Field(default=40.0, gt=0.0, le=MAX_SENSOR_RANGE, description="depth beyond this is ignored, metres")
     strategy: str = Field(default="magician", min_length=1, max_length=64, description=f"one of {', '.join(STRATEGY_NAMES)}")
     params: PlanParams = Field(default_factory=PlanParams)
     seed: int = Field(default=0, ge=0, lt=2**63)

@@ -329,3 +329,16 @@ def test_the_schema_is_deterministic_and_msgpack_and_json_safe():
 def test_the_committed_schema_files_are_up_to_date():
     stale = stale_schema_files(SCHEMA_DIR)
     assert not stale, f"docs/schema is out of date ({', '.join(stale)}): regenerate with `{REGENERATE}`"
+
+
+@pytest.mark.parametrize("field", ["sensor_range", "collision_radius"])
+def test_absurd_ranges_are_refused_at_validation(field):
+    from magician.schemas import Box, DroneGridSpace, SessionSpec
+    from magician.schemas.messages import validation_error_body
+
+    box = Box(min=(0.0, 0.0, 0.0), max=(10.0, 10.0, 10.0))
+    extra = {"sensor_range": 1e300} if field == "sensor_range" else {"planner": {"collision_radius": 1e300}}
+    with pytest.raises(ValidationError) as refused:
+        SessionSpec(bounds=box, action_space=DroneGridSpace(camera_box=box, nx=3, ny=3, nz=3), **extra)
+    body = validation_error_body(refused.value, "create_session request")
+    assert body.code.value == "invalid_argument" and field in body.message and "less than or equal" in body.message
