@@ -48,9 +48,9 @@ FRAGMENT_BUDGET = 8_000_000
 """Fragments reserved at once (13 bytes each): views are composited in groups whose worst case fits,
 so memory stays bounded however close a Gaussian comes to a camera."""
 
-# numba's default (workqueue) threading layer must not be entered from two threads at once. The daemon
-# renders on its one worker thread, but a program that embeds the planner core may plan on several.
-# Kernels take milliseconds, so one lock costs nothing.
+# numba's workqueue threading layer (the fallback when neither OpenMP nor TBB is there) must not be
+# entered from two threads at once, and the daemon plans on --workers threads (a program embedding
+# the planner core may use more). Kernels take milliseconds, so one lock costs little.
 _KERNEL_LOCK = threading.Lock()
 
 
