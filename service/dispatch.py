@@ -86,10 +86,6 @@ from .strategies import STRATEGIES
 
 log = logging.getLogger("magician.service")
 
-CONTROL_PROCEDURES = ("health", "metrics", "schema", "list_sessions", "cancel")
-"""Answered on the intake thread, never queued behind compute: they touch no session state."""
-
-
 @dataclass
 class Hosted:
     """A session with what the planner keeps beside it."""
@@ -167,6 +163,7 @@ class Dispatcher:
         """queue figures for ``metrics``; the server replaces it"""
         self.cancel_queued: Callable[[str], int] = lambda session_id: 0
         """drops a session's queued requests (the server replies to them); returns how many"""
+        # Answered on the intake thread (with cancel), never queued behind compute: no session state.
         self._control: dict[str, Callable[[Any], Reply | bytes]] = {
             "health": self.health,
             "metrics": self.metrics,
@@ -229,6 +226,10 @@ class Dispatcher:
             return self._answer(admitted.procedure, self._session_procedures[admitted.procedure](hosted, request, admitted))
         except Exception as exc:
             return self._failure(admitted.procedure, admitted.procedure, exc)
+
+    def count_refusal(self, code: ErrorCode) -> None:
+        """Count a request the server refused before the dispatcher saw it (for ``metrics``)."""
+        self._counters.count("", False, code.value)
 
     def _answer(self, procedure: str, reply: Reply | bytes) -> Answer:
         self._counters.count(procedure, True)

@@ -181,7 +181,7 @@ class Server:
             self._refuse(query, code, str(exc), exc.details)
 
     def _refuse(self, query: zenoh.Query, code: ErrorCode, message: str, details: dict | None = None) -> None:
-        self.dispatcher._counters.count("", False, code.value)
+        self.dispatcher.count_refusal(code)
         _reply(query, False, pack(ErrorBody(code=code, message=message, details=details or {})))
 
     def _cancel_queued(self, session_id: str) -> int:

@@ -210,28 +210,27 @@ def pki(tmp_path_factory) -> Path:
     return make_pki(tmp_path_factory.mktemp("pki"), clients=("robot-1", "robot-2"))
 
 
-@pytest.fixture(scope="module")
-def userpass_daemon(pki, tmp_path_factory):
-    d = start_secured_daemon(tmp_path_factory.mktemp("userpass"), "userpass-daemon.json5", pki,
-                             lambda ep: client_config("userpass-client.json5", pki, ep))
+def _secured(tmp_path_factory, pki, daemon_file: str, client_file: str):
+    """A daemon started with one of the example configs, probed with its client config."""
+    d = start_secured_daemon(tmp_path_factory.mktemp(daemon_file.split("-")[0]), daemon_file, pki,
+                             lambda ep: client_config(client_file, pki, ep))
     yield d
     assert d.stop() == 0, d.stderr
+
+
+@pytest.fixture(scope="module")
+def userpass_daemon(pki, tmp_path_factory):
+    yield from _secured(tmp_path_factory, pki, "userpass-daemon.json5", "userpass-client.json5")
 
 
 @pytest.fixture(scope="module")
 def mtls_daemon(pki, tmp_path_factory):
-    d = start_secured_daemon(tmp_path_factory.mktemp("mtls"), "mtls-daemon.json5", pki,
-                             lambda ep: client_config("mtls-client.json5", pki, ep))
-    yield d
-    assert d.stop() == 0, d.stderr
+    yield from _secured(tmp_path_factory, pki, "mtls-daemon.json5", "mtls-client.json5")
 
 
 @pytest.fixture(scope="module")
 def acl_daemon(pki, tmp_path_factory):
-    d = start_secured_daemon(tmp_path_factory.mktemp("acl"), "acl-daemon.json5", pki,
-                             lambda ep: client_config("userpass-client.json5", pki, ep))
-    yield d
-    assert d.stop() == 0, d.stderr
+    yield from _secured(tmp_path_factory, pki, "acl-daemon.json5", "userpass-client.json5")
 
 
 # ---------------------------------------------------------------------------------- examples
