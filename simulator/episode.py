@@ -15,12 +15,13 @@ import json
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Protocol, Sequence
 
 import numpy as np
 
 from magician.client import PlannerClient
-from magician.schemas import ActionSpace, MoveReport, PlannerOptions, PlanParams, SessionSpec, depth_to_points
+from magician.schemas import (ActionSpace, Intrinsics, MoveReport, PlannerOptions, PlanParams, PlanResult, SessionSpec,
+                              depth_to_points)
 
 from .metrics import CoverageTracker, auc, final_coverage
 from .novel_views import NovelViews
@@ -48,6 +49,25 @@ class EpisodeConfig:
     discount: Optional[float] = None  # gamma of the accumulated gain (default: the planner's)
     pose_noise_m: float = 0.0  # sigma of the translation noise on the poses the planner receives, metres per axis
     pose_noise_deg: float = 0.0  # sigma of the rotation noise (random axis) on those poses, degrees
+    return_beams: bool = False  # ask every plan for its final beams (a viewer draws them)
+
+
+class EpisodeObserver(Protocol):
+    """Something that watches an episode as it runs: a viewer, a recorder, a bag writer.
+
+    ``step`` counts frames: frame 0 is the first one, before any plan; the plan of step ``k`` is
+    made after frame ``k``. Observers must not change the arrays they are given.
+    """
+
+    def on_frame(self, step: int, depth: np.ndarray, pose: np.ndarray, sent_pose: np.ndarray, intrinsics: Intrinsics,
+                 coverage: float, last_move: Optional[MoveReport]) -> None:
+        """A frame was captured at the true ``pose`` and sent with ``sent_pose`` (noisy or not)."""
+
+    def on_plan(self, step: int, plan: PlanResult, session) -> None:
+        """The plan asked after frame ``step``; ``session`` is the SDK session (e.g. for ``state``)."""
+
+    def close(self) -> None:
+        """The episode ended (also after an error): flush and release."""
 
 
 @dataclass
@@ -114,25 +134,32 @@ class _EpisodeLoop:
     """
 
     def __init__(self, session, rig: Rig, tracker: CoverageTracker, noise: PoseNoise, space: ActionSpace,
-                 config: EpisodeConfig, pose: np.ndarray):
+                 config: EpisodeConfig, pose: np.ndarray, observers: Sequence[EpisodeObserver] = ()):
         self.session, self.rig, self.tracker, self.noise, self.space, self.config = session, rig, tracker, noise, space, config
+        self.observers = list(observers)
         self.pose = pose
         self.poses: list[np.ndarray] = [pose]
         self.actions: list[str] = []
         self.statuses: list[str] = []
         self.plan_times: list[float] = []
         self.observe_times: list[float] = []
-        self.coverage = [self.capture()]
+        self.coverage: list[float] = []
+        self.coverage.append(self.capture())
 
     def capture(self, last_move: Optional[MoveReport] = None) -> float:
         """Render at the true pose, send the frame (with what became of the move tried since the
         previous one), and return the coverage after it."""
         sensor, pose = self.rig.sensor, self.pose
         depth = sensor.render(pose)
+        sent_pose = self.noise(pose)
         t0 = time.perf_counter()
-        self.session.observe(depth, self.noise(pose), timeout=self.config.observe_timeout, last_move=last_move)
+        self.session.observe(depth, sent_pose, timeout=self.config.observe_timeout, last_move=last_move)
         self.observe_times.append(time.perf_counter() - t0)
-        return self.tracker.update(depth_to_points(depth, sensor.intrinsics, pose, sensor.max_range))
+        coverage = self.tracker.update(depth_to_points(depth, sensor.intrinsics, pose, sensor.max_range))
+        step = len(self.coverage)  # the frame about to be appended
+        for observer in self.observers:
+            observer.on_frame(step, depth, pose, sent_pose, sensor.intrinsics, coverage, last_move)
+        return coverage
 
     def done(self) -> bool:
         """The step budget is spent (the first frame is step 0)."""
@@ -141,9 +168,12 @@ class _EpisodeLoop:
     def step(self, bar) -> None:
         """One plan, and as many of its moves as the robot executes (at least one step of the budget)."""
         t0 = time.perf_counter()
-        plan = self.session.plan(timeout=self.config.plan_timeout)
+        plan = self.session.plan(timeout=self.config.plan_timeout,
+                                 **({"return_beams": True} if self.config.return_beams else {}))
         self.plan_times.append(time.perf_counter() - t0)
         self.statuses.append(plan.status.value)
+        for observer in self.observers:
+            observer.on_plan(len(self.coverage) - 1, plan, self.session)
         if len(plan.actions) == 0:
             # Nothing to execute: the robot holds still; the budget still runs out. ("explored"
             # with moves is advice that the robot may stop; the protocol spends the whole
@@ -193,11 +223,13 @@ def run_episode(
     config: EpisodeConfig,
     progress: bool = True,
     novel_views: Optional[NovelViews] = None,
+    observers: Sequence[EpisodeObserver] = (),
 ) -> EpisodeResult:
     """Explore ``scene`` for ``config.steps`` moves from start pose ``config.start``.
 
     With ``novel_views`` (selected on the same ``gt_points``), ``extra["novel_view_coverage"]`` is the
-    covered fraction of what those views see, at the end of the episode (supplementary B.1)."""
+    covered fraction of what those views see, at the end of the episode (supplementary B.1).
+    ``observers`` see every frame and plan as the episode runs; each is closed when it ends."""
     from tqdm import tqdm
 
     t_begin = time.perf_counter()
@@ -208,13 +240,18 @@ def run_episode(
     # Seeded by (seed, start): reproducible, and the same for every strategy on the same start.
     noise = PoseNoise(config.pose_noise_m, config.pose_noise_deg, seed=(config.seed, config.start))
 
-    with client.create_session(session_spec) as session:
-        loop = _EpisodeLoop(session, rig, tracker, noise, session_spec.action_space, config, spec.start_pose(config.start))
-        bar = tqdm(total=config.steps, desc=f"{scene.name}/{config.strategy}/start{config.start}",
-                   disable=not progress, unit="step", leave=False)
-        while not loop.done():
-            loop.step(bar)
-        bar.close()
+    try:
+        with client.create_session(session_spec) as session:
+            loop = _EpisodeLoop(session, rig, tracker, noise, session_spec.action_space, config,
+                                spec.start_pose(config.start), observers)
+            bar = tqdm(total=config.steps, desc=f"{scene.name}/{config.strategy}/start{config.start}",
+                       disable=not progress, unit="step", leave=False)
+            while not loop.done():
+                loop.step(bar)
+            bar.close()
+    finally:
+        for observer in observers:
+            observer.close()
 
     extra = {"pose_noise_m": config.pose_noise_m, "pose_noise_deg": config.pose_noise_deg} if noise.enabled else {}
     if novel_views is not None:
