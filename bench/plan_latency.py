@@ -5,6 +5,7 @@ measured side by side in the same run. A script that measures and prints, not a 
     python bench/plan_latency.py                      # CPU, defaults
     python bench/plan_latency.py --device cuda        # on a GPU box
     python bench/plan_latency.py --planning-scale 0.25 --proxy-density 2
+    python bench/plan_latency.py --strategies fisher scone --no-naive   # other strategies, same states
 
 Runs in-process on the planner core (no Zenoh), closing the loop with the Embree simulator.
 """
@@ -53,6 +54,9 @@ def main(argv=None) -> int:
                         help="occupancy model of the session (default: %(default)s)")
     parser.add_argument("--occupancy-weights", default=None, help="weights name of a learned model (default: shipped)")
     parser.add_argument("--no-naive", action="store_true", help="skip the naive reference (slow)")
+    parser.add_argument("--strategies", nargs="+", default=[], choices=sorted(STRATEGIES), metavar="NAME",
+                        help="also time these strategies on the same session states, interleaved with magician's "
+                        "plans (the episode itself is magician's); their p50 is reported with its ratio to magician's")
     parser.add_argument("--out", default="runs/bench/plan_latency.json")
     args = parser.parse_args(argv)
 
@@ -89,8 +93,11 @@ def main(argv=None) -> int:
         observe_s.append(time.perf_counter() - t0)
         frames.append((depth, pose))
         if step in args.checkpoints:
-            rows.append(measure(state, frames, params, step, args.repeats, not args.no_naive))
+            rows.append(measure(state, frames, params, step, args.repeats, not args.no_naive, args.strategies))
             print(format_row(rows[-1]), flush=True)
+            for name, other in rows[-1].get("strategies", {}).items():
+                print(f"          {name}: plan p50 {1000 * other['plan_p50_s']:.0f} ms, p95 "
+                      f"{1000 * other['plan_p95_s']:.0f} ms, {other['over_magician']:.2f}x magician's", flush=True)
         plan = state.plan(params)
         if plan.actions and robot.try_move(pose, plan.poses[0]):
             pose = plan.poses[0]
@@ -110,13 +117,19 @@ def main(argv=None) -> int:
     return 0
 
 
-def measure(state, frames, params, step, repeats, with_naive) -> dict:
+def measure(state, frames, params, step, repeats, with_naive, others=()) -> dict:
     times, plans = [], []
+    other_times = {name: [] for name in others if STRATEGIES[name] is not state.strategy}
     for _ in range(repeats):
         state.occupancy.forget_prediction()  # every plan of an episode follows a new frame: time the prediction too
         t0 = time.perf_counter()
         plans.append(state.strategy(state.view(), params, False).result)  # measured, not applied to the episode
         times.append(time.perf_counter() - t0)
+        for name, spent in other_times.items():  # interleaved: a load change on shared cores hits all alike
+            state.occupancy.forget_prediction()
+            t0 = time.perf_counter()
+            STRATEGIES[name](state.view(), params, False)
+            spent.append(time.perf_counter() - t0)
     plan = plans[-1]
     row = {
         "step": step, "plan_p50_s": percentile(times, 50), "plan_p95_s": percentile(times, 95),
@@ -125,6 +138,10 @@ def measure(state, frames, params, step, repeats, with_naive) -> dict:
         "renders_per_s": plan.stats.n_poses_rendered / max(plan.stats.stage_times_s["render"], 1e-9),
         "ms_per_distinct_pose": 1000 * percentile(times, 50) / max(plan.stats.n_poses_rendered, 1),
     }
+    if other_times:
+        row["strategies"] = {name: {"plan_p50_s": percentile(t, 50), "plan_p95_s": percentile(t, 95),
+                                    "over_magician": percentile(t, 50) / percentile(times, 50)}
+                             for name, t in other_times.items()}
     if with_naive and state.spec.planner.occupancy == "geometric":  # the naive reference knows the geometric model only
         t0 = time.perf_counter()
         actions, gains, _, renders = naive_plan(state, frames, params)

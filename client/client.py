@@ -360,6 +360,37 @@ class Session:
             raise InvalidArgument(f"invalid observe request (not sent): {exc}", code=ErrorCode.INVALID_ARGUMENT) from None
         return self._call("observe", request, ObserveReply, timeout)
 
+    def observe_points(
+        self,
+        points: np.ndarray,
+        pose: np.ndarray,
+        frame: str = "world",
+        seq: int | None = None,
+        timeout: float | None = None,
+        timestamp: float | None = None,
+        last_move: MoveReport | dict[str, Any] | None = None,
+    ) -> ObserveReply:
+        """Send one posed point cloud (a lidar scan, a pre-fused cloud) instead of a depth frame.
+
+        ``points``: [N, 3] metres (other float dtypes are converted to float32), finite (drop NaN
+        rows first), in the world frame or, with ``frame="sensor"``, in the pose's OpenCV camera
+        frame. ``pose``: [4, 4] camera-to-world of the sensor; its translation is where every ray
+        starts. The planner maps the points within the session's sensor range and carves the space
+        along each ray up to its point. ``seq``, ``last_move``: as for :meth:`observe`.
+        """
+        points = np.asarray(points)
+        if np.issubdtype(points.dtype, np.floating) and points.dtype != np.float32:
+            points = points.astype(np.float32)
+        if seq is None:
+            seq = self.next_seq
+        self.next_seq = max(self.next_seq, seq + 1)
+        request = _request(
+            ObserveRequest, "observe",
+            token=self.token, seq=seq, points=points, points_frame=frame, pose=np.asarray(pose, dtype=np.float64),
+            timestamp=timestamp, last_move=last_move,
+        )
+        return self._call("observe", request, ObserveReply, timeout)
+
     def plan(self, timeout: float | None = None, **overrides: Any) -> PlanResult:
         """Ask for a trajectory from the current pose; ``overrides``: any :class:`PlanParams` field
         (beam_width, horizon, execute_steps, discount, explored_fraction, deadline_s, trap_steps) for
@@ -373,10 +404,17 @@ class Session:
             raise _not_sent(exc, "plan") from None
         return self._call("plan", request, PlanResult, timeout)
 
-    def state(self, include_points: bool = False, timeout: float | None = None, max_points: int | None = None) -> StateReply:
+    def state(self, include_points: bool = False, timeout: float | None = None, max_points: int | None = None,
+              include_gaussians: bool = False, max_gaussians: int | None = None) -> StateReply:
+        """The session's counters and current pose; with ``include_points`` (a subsample of) its
+        surface map, with ``include_gaussians`` (a subsample of) its Imagined Gaussians."""
         fields: dict[str, Any] = {"include_points": include_points, "token": self.token}
         if max_points is not None:
             fields["max_points"] = max_points
+        if include_gaussians:  # sent only when asked for: a planner older than the field still answers the rest
+            fields["include_gaussians"] = True
+        if max_gaussians is not None:
+            fields["max_gaussians"] = max_gaussians
         return self._call("state", _request(StateRequest, "state", **fields), StateReply, timeout)
 
     def reset(self, timeout: float | None = None) -> ResetReply:

@@ -31,8 +31,8 @@ from .keys import (
 )
 from .messages import (
     DEFAULT_SENSOR_INTRINSICS,
-    MAX_DEPTH_PIXELS,
     OCCUPANCY_MODELS,
+    ROBOT_DISCOUNT,
     STRATEGY_NAMES,
     PROCEDURES,
     Beam,
@@ -48,9 +48,6 @@ from .messages import (
     ListSessionsRequest,
     MetricsReply,
     MetricsRequest,
-    MoveReport,
-    ObserveReply,
-    ObserveRequest,
     PlanParams,
     PlannerOptions,
     PlanRequest,
@@ -68,10 +65,11 @@ from .messages import (
     SessionSpec,
     StateReply,
     StateRequest,
-    check_depth_shape,
     error_details,
     validation_error_body,
 )
+from .observe import MAX_DEPTH_PIXELS, MoveReport, ObserveReply, ObserveRequest, check_depth_shape
+from .point_cloud import MAX_CLOUD_POINTS
 from .version import PROTOCOL_VERSION
 
 __all__ = [name for name in dir() if not name.startswith("_")]

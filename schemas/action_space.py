@@ -7,7 +7,7 @@ and to interpret a pose it was sent. Everything here is plain numpy.
 from __future__ import annotations
 
 import math
-from typing import Annotated, Any, ClassVar, Hashable, Literal, Union
+from typing import Annotated, Any, ClassVar, Hashable, Literal, Optional, Union
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -47,6 +47,12 @@ class RobotSpace(BaseModel):
             raise ValueError(f"the action space has {n:,} states ({self.state_count_explained}), more than "
                              f"the limit of {MAX_ACTION_STATES:,}: use a coarser grid or longer moves")
         return self
+
+    def body_band(self, radius: float) -> Optional[tuple[float, float]]:
+        """(bottom, top) z of a robot body that is a vertical cylinder of ``radius`` (only obstacles in
+        that band block its moves, measured horizontally); ``None``: the body is a sphere of ``radius``
+        round the camera centre."""
+        return None
 
     # A space that travels on the wire (a member of ActionSpace) also defines the next three: the
     # session spec checks its size and its reach from them. The search and the frontier need none.
@@ -235,8 +241,26 @@ class PlanarSpace(RobotSpace):
     step: float = Field(default=0.5, gt=0.0, le=MAX_COORDINATE,
                         description="forward move, metres; at most the diagonal of the area")
     turn_deg: float = Field(default=30.0, gt=0.0, le=180.0, description="turn angle, degrees")
+    body_bottom: Optional[Coordinate] = Field(
+        default=None,
+        description="z of the bottom of the robot's body, metres: the body is then a vertical cylinder of the "
+        "collision radius from here to that radius above the camera, and only obstacles in that height band block a "
+        "move; default: a sphere of the collision radius round the camera centre",
+    )
 
     MOVES: ClassVar[tuple[str, ...]] = ("forward", "turn_left", "turn_right")
+
+    @model_validator(mode="after")
+    def _body_below_the_camera(self) -> "PlanarSpace":
+        if self.body_bottom is not None and not self.body_bottom < self.camera_height:
+            raise ValueError(f"body_bottom ({self.body_bottom:g} m) must be below camera_height ({self.camera_height:g} m)")
+        return self
+
+    def body_band(self, radius: float) -> Optional[tuple[float, float]]:
+        """(bottom, top) z of the cylinder body of ``radius``, or ``None`` for a sphere body."""
+        if self.body_bottom is None:
+            return None
+        return float(self.body_bottom), float(self.camera_height) + float(radius)
 
     @model_validator(mode="after")
     def _step_fits_the_area(self) -> "PlanarSpace":

@@ -9,20 +9,17 @@ from __future__ import annotations
 import copy
 import math
 from enum import Enum
-from typing import Annotated, Any, Literal, Optional
+from typing import Annotated, Any, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator, model_validator
-from pydantic_core import PydanticCustomError
+from pydantic import BaseModel, Field, create_model, field_validator, model_validator
 
 from .action_space import ActionSpace
-from .codec import WIRE_CONFIG, WIRE_TYPE_ERRORS, describe_wire_value
+from .codec import WIRE_TYPE_ERRORS, describe_wire_value
 from .errors import ErrorBody, ErrorCode
-from .geometry import Box, Coordinate, Intrinsics, NDArray, PoseMatrix
-from .version import PROTOCOL_VERSION
-
-MAX_DEPTH_PIXELS = 4096 * 2048
-"""Largest depth frame accepted (8.4 MP); a bigger one is ``resource_exhausted``."""
+from .geometry import Box, Intrinsics, NDArray
+from .observe import ObserveReply, ObserveRequest
+from .wire import MAX_TOKEN_LENGTH, Reply, Request, SessionRequest, WireModel
 
 MAX_SENSOR_RANGE = 10_000.0
 """Longest sensor range accepted, metres: beyond any depth camera or lidar (a 1e300 range made the
@@ -34,38 +31,14 @@ MAX_CLEARANCE = 1_000.0
 PLANNING_SCALE = 0.125
 """Default planning resolution relative to the sensor's."""
 
-STRATEGY_NAMES = ("magician", "greedy", "frontier", "random")
-"""The strategies every planner serves, in the order tables list them (DESIGN §7)."""
+STRATEGY_NAMES = ("random", "scone", "greedy", "fisher", "frontier", "magician")
+"""The strategies every planner serves, in the order tables list them (DESIGN §7, supplementary Tables 6-7)."""
 
 OCCUPANCY_MODELS = ("geometric", "shell_fill", "learned")
 """The occupancy models a session may choose (``PlannerOptions.occupancy``)."""
 
 DEFAULT_SENSOR_INTRINSICS = Intrinsics.from_vertical_fov(456, 256, 60.0)
 """The simulator's depth camera: 456x256 pixels, 60 degrees vertical field of view."""
-
-
-class WireModel(BaseModel):
-    """Strict: see :data:`~magician.schemas.codec.WIRE_CONFIG` for what each field type accepts."""
-
-    model_config = ConfigDict(**WIRE_CONFIG, arbitrary_types_allowed=True)
-
-
-class Request(WireModel):
-    protocol_version: int = PROTOCOL_VERSION
-
-
-class Reply(WireModel):
-    protocol_version: int = PROTOCOL_VERSION
-
-
-MAX_TOKEN_LENGTH = 128
-
-
-class SessionRequest(Request):
-    """A request addressed to one session: it carries the session's token, the secret that
-    ``create_session`` returned. Without it the call is ``permission_denied``."""
-
-    token: str = Field(default="", max_length=MAX_TOKEN_LENGTH, description="the session's token (from create_session)")
 
 
 # ---------------------------------------------------------------- sessions
@@ -77,11 +50,13 @@ class PlanParams(WireModel):
     beam_width: int = Field(default=10, ge=1, le=256, description="N_b: beams kept after each depth")
     horizon: int = Field(default=10, ge=1, le=200, description="N_d: look-ahead steps of a trajectory")
     execute_steps: int = Field(default=1, ge=1, le=200, description="N_f: steps the robot should execute before replanning")
-    discount: float = Field(
-        default=0.7, gt=0.0, le=1.0,
-        description="gamma: a trajectory scores sum_i gamma^(i-1) G(c_i); 1 = the paper's plain sum, which lets "
-        "replanning postpone the best view step after step (castle start 1, 30 steps: AUC 0.14 at 1, 0.25 at 0.9, "
-        "0.35 at 0.7, 0.32 at 0.5)",
+    discount: Optional[float] = Field(
+        default=None, gt=0.0, le=1.0,
+        description="gamma: a trajectory scores sum_i gamma^(i-1) G(c_i); default: the robot's (ROBOT_DISCOUNT), "
+        "0.7 on a drone grid, where 1 (the paper's plain sum) lets replanning postpone the best view step after "
+        "step (castle start 1, 30 steps: AUC 0.14 at 1, 0.25 at 0.9, 0.35 at 0.7, 0.32 at 0.5), and 1.0 for a "
+        "planar robot, whose 30-degree turns make a view a few steps away weigh too little under 0.7 (indoor "
+        "floors: AUC +0.018 and 30 % less idle rotation at 1.0)",
     )
     explored_fraction: float = Field(
         default=0.02, ge=0.0, le=1.0,
@@ -111,6 +86,11 @@ class PlanParams(WireModel):
         if self.execute_steps > self.horizon:
             raise ValueError(f"execute_steps ({self.execute_steps}) cannot exceed horizon ({self.horizon})")
         return self
+
+
+ROBOT_DISCOUNT: dict[str, float] = {"drone_grid": 0.7, "planar": 1.0}
+"""The discount a session gets when its spec does not give one, by action-space kind (see
+:attr:`PlanParams.discount`)."""
 
 
 class PlannerOptions(WireModel):
@@ -166,6 +146,14 @@ class SessionSpec(WireModel):
         default=None, gt=0.0, description="surface-map voxel edge, metres; default: mean bounds extent / 256"
     )
     label: str = Field(default="", max_length=256, description="free text shown by list_sessions")
+
+    @model_validator(mode="after")
+    def _robot_discount(self) -> "SessionSpec":
+        # Resolved here, once: a session's params are always complete, so plans and the journal
+        # never depend on a default that could change between versions.
+        if self.params.discount is None:
+            self.params = self.params.merged(discount=ROBOT_DISCOUNT.get(self.action_space.kind, 0.7))
+        return self
 
     @model_validator(mode="after")
     def _cameras_reach_the_bounds(self) -> "SessionSpec":
@@ -269,113 +257,6 @@ class ListSessionsReply(Reply):
     n_hidden: int = Field(default=0, description="open sessions not listed because the caller holds no token of theirs")
 
 
-# ---------------------------------------------------------------- observe
-
-Point3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
-"""A point in world metres: three finite numbers within +-MAX_COORDINATE."""
-
-
-class MoveReport(WireModel):
-    """What became of the last move the robot tried, between its previous frame and this one.
-
-    The robot knows whether its safety layer let it move; the planner can only guess from the
-    poses, and pose noise makes that guess unreliable. A refusal tells the planner where an obstacle
-    it has not mapped stands, so it neither plans the move again nor boxes the robot in.
-    """
-
-    outcome: Literal["made", "refused"]
-    target: Optional[Point3] = Field(
-        default=None, description="camera centre the robot was sent to (a planned pose's translation), world metres; "
-        "default: the first move of the last plan",
-    )
-    travelled: Optional[float] = Field(
-        default=None, ge=0.0, le=1.0, allow_inf_nan=False,
-        description="refused only: fraction of the move that was clear, i.e. how far the robot went (or could have "
-        "gone) before the obstacle stopped it",
-    )
-    contact: Optional[Point3] = Field(
-        default=None, description="refused only: where the robot touched or sensed the obstacle, world metres",
-    )
-
-    @field_validator("target", "contact", mode="before")
-    @classmethod
-    def _array_to_list(cls, value: Any) -> Any:
-        return value.tolist() if isinstance(value, np.ndarray) else value
-
-    @model_validator(mode="after")
-    def _refusal_details(self) -> "MoveReport":
-        if self.outcome == "made" and (self.travelled is not None or self.contact is not None):
-            raise ValueError("travelled and contact describe a refused move; a move that was made has neither")
-        return self
-
-
-class ObserveRequest(SessionRequest):
-    """One posed depth frame. ``depth`` is float32 metres of z-depth, or uint16 with ``depth_scale``
-    metres per unit (0.001 for millimetres). 0, NaN and +inf mean no return; negative is invalid."""
-
-    seq: int = Field(ge=0, lt=2**63, description="client sequence number; a repeated seq is acknowledged, not integrated twice")
-    depth: NDArray = Field(description="[H, W] z-depth image: float32 metres, or uint16 with depth_scale")
-    pose: PoseMatrix = Field(description="camera-to-world 4x4 (OpenCV camera axes), float64")
-    depth_scale: Optional[float] = Field(default=None, gt=0.0, allow_inf_nan=False)
-    intrinsics: Optional[Intrinsics] = Field(default=None, description="default: the session's sensor_intrinsics")
-    timestamp: Optional[float] = Field(default=None, allow_inf_nan=False)
-    last_move: Optional[MoveReport] = Field(
-        default=None, description="what became of the move tried since the previous frame; without it the planner "
-        "guesses (a frame where the last plan started means refused), until a client has sent one report",
-    )
-
-    @field_validator("depth")
-    @classmethod
-    def _check_depth(cls, depth: np.ndarray) -> np.ndarray:
-        if depth.ndim != 2:
-            raise ValueError(f"depth must be a 2-D (height, width) image, got shape {list(depth.shape)}")
-        if depth.size > MAX_DEPTH_PIXELS:
-            raise PydanticCustomError(
-                "resource_exhausted",
-                "depth image of {pixels} pixels exceeds the limit of {limit}",
-                {"pixels": int(depth.size), "limit": MAX_DEPTH_PIXELS},
-            )
-        if depth.dtype == np.float32:
-            if np.any(depth < 0) or np.any(np.isneginf(depth)):
-                raise ValueError("depth holds negative values; use 0, NaN or +inf for no return")
-        elif depth.dtype != np.uint16:
-            raise ValueError(f"depth dtype must be float32 (metres) or uint16 (with depth_scale), got {depth.dtype}")
-        return depth
-
-    @model_validator(mode="after")
-    def _check_scale(self) -> "ObserveRequest":
-        if self.depth.dtype == np.uint16 and self.depth_scale is None:
-            raise ValueError("uint16 depth needs depth_scale (metres per unit, e.g. 0.001 for millimetres)")
-        if self.depth.dtype == np.float32 and self.depth_scale is not None:
-            raise ValueError("depth_scale applies to uint16 depth only; float32 depth is already in metres")
-        if self.intrinsics is not None:
-            check_depth_shape(self.depth, self.intrinsics)
-        return self
-
-    def depth_metres(self) -> np.ndarray:
-        """Depth as float32 metres; invalid pixels (0 or NaN) are 0, no-return within range is +inf."""
-        if self.depth.dtype == np.uint16:
-            return self.depth.astype(np.float32) * np.float32(self.depth_scale)
-        return np.nan_to_num(self.depth, nan=0.0, posinf=np.inf)
-
-
-def check_depth_shape(depth: np.ndarray, intrinsics: Intrinsics) -> None:
-    expected = (intrinsics.height, intrinsics.width)
-    if tuple(depth.shape) != expected:
-        raise ValueError(
-            f"depth shape {list(depth.shape)} does not match intrinsics (height, width) = {list(expected)}"
-        )
-
-
-class ObserveReply(Reply):
-    seq: int
-    integrated: bool = Field(description="false when this seq had been integrated before")
-    n_valid_pixels: int
-    n_points_added: int
-    n_map_points: int
-    n_frames: int
-
-
 # ---------------------------------------------------------------- plan
 
 
@@ -477,6 +358,9 @@ class PlanResult(Reply):
 class StateRequest(SessionRequest):
     include_points: bool = Field(default=False, description="also return (a subsample of) the surface map")
     max_points: int = Field(default=200_000, ge=1, le=5_000_000)
+    include_gaussians: bool = Field(default=False, description="also return (a subsample of) the Imagined Gaussians "
+                                    "a plan made now would score views with (a viewer draws them)")
+    max_gaussians: int = Field(default=50_000, ge=1, le=1_000_000)
 
 
 class StateReply(Reply):
@@ -488,6 +372,12 @@ class StateReply(Reply):
     n_map_points: int
     current_pose: Optional[NDArray] = None
     map_points: Optional[NDArray] = Field(default=None, description="[M, 3] float32, when requested")
+    # The Imagined Gaussians, when requested: float32, at most max_gaussians of them (evenly strided).
+    n_gaussians: Optional[int] = Field(default=None, description="Imagined Gaussians in all, before the subsample")
+    gaussian_means: Optional[NDArray] = Field(default=None, description="[G, 3] world metres")
+    gaussian_opacities: Optional[NDArray] = Field(default=None, description="[G] predicted occupancy, in (0.5, 1]")
+    gaussian_novelty: Optional[NDArray] = Field(default=None, description="[G] 1 where no surface was observed yet, else 0")
+    gaussian_scale: Optional[float] = Field(default=None, description="isotropic standard deviation, metres")
 
 
 class ResetRequest(SessionRequest):

@@ -33,11 +33,12 @@ from pathlib import Path
 
 import torch
 
-from magician.schemas import ErrorCode, PlanParams, SessionSpec
+from magician.schemas import ErrorCode, ObserveRequest, PlanParams, SessionSpec
 
 from .errors import ServiceError
 from .frontier import MAX_BFS_STATES
 from .occupancy.features import CHANNELS
+from .point_cloud import MAX_FACE_SIDE
 from .proxies import proxy_count
 from .render import PLANNING_RENDER, resolve_method
 from .render.settings import PAD
@@ -276,6 +277,36 @@ def estimate_observe(spec: SessionSpec, pixels: int | None = None) -> int:
     # The merge builds the new map beside the old one; the voxel index is computed first and kept.
     merge = MAX_MAP_POINTS * (MAP_POINT_BYTES + VOXEL_INDEX_BYTES)
     return max(frame + n * per_proxy + merge, n * SNAPSHOT_BYTES_PER_PROXY)
+
+
+CLOUD_BYTES_PER_POINT = 120
+"""One point-cloud frame per point, besides its merge into the map (``point_cloud.cloud_frame``): the
+decoded request and its copy (24), the sensor-frame coordinates, their norm, face index and masks
+(~40), a face's coordinates, pixels and depth (~30), the world points in range and those inside the
+bounds (~25). Measured with the merge, the proxies' update and the k-d tree: 90-120 B per point of
+peak resident growth for 0.25-4M points at density 1, against 440 estimated here (the map merge's
+per-point bound dominates)."""
+CLOUD_FACE_BYTES = 6 * MAX_FACE_SIDE**2 * 12
+"""The six face images at their finest: depth and its copy on the proxies' device (8 per pixel), and
+the occupancy grid a face's resolution is chosen on (4 per pixel, one face at a time)."""
+CLOUD_BYTES_PER_PROXY = 48
+"""``integrate_views`` per proxy point beyond one depth view: the running counts, occlusion and
+frustum masks (13) and the kept view-histogram votes (index and bin, int64: 16), with slack."""
+
+
+def estimate_observe_cloud(spec: SessionSpec, n_points: int) -> int:
+    """Working bytes of one observe of an ``n_points``-point cloud: an observe of no pixels, plus the
+    points (each also merged into the map) and the cube of face images at their finest."""
+    cloud = n_points * (CLOUD_BYTES_PER_POINT + MERGE_BYTES_PER_NEW_POINT) + CLOUD_FACE_BYTES
+    return estimate_observe(spec, pixels=0) + cloud + proxy_count(spec.planner.proxy_density) * CLOUD_BYTES_PER_PROXY
+
+
+def estimate_frame(spec: SessionSpec, request: ObserveRequest) -> int:
+    """Working bytes of the observe of ``request``: its depth image (which may bring its own
+    intrinsics, up to 8.4 MP) or its point cloud."""
+    if request.points is not None:
+        return estimate_observe_cloud(spec, len(request.points))
+    return estimate_observe(spec, int(request.depth.size))
 
 
 def estimate_plan(spec: SessionSpec, params: PlanParams, device: torch.device | str = "cpu",

@@ -74,16 +74,27 @@ SegmentLike = Union[Refusal, tuple[np.ndarray, np.ndarray]]
 class CollisionChecker:
     """Obstacle points [M, 3] (world metres), a clearance radius (metres), and the moves the robot
     was sent but did not make: each blocks its segment both ways and, with ``patches``, adds its
-    refusal patch to the obstacle points (see the module doc)."""
+    refusal patch to the obstacle points (see the module doc).
+
+    ``band`` (bottom, top) z makes the body a vertical cylinder of ``radius`` spanning that band (a
+    wheeled robot from just above its floor to its camera): only obstacles inside the band count, at
+    their horizontal distance. Without it the body is a sphere of ``radius`` round the camera centre.
+    The cylinder is the same distance test with every point and segment flattened onto z = 0.
+    """
 
     def __init__(self, points: np.ndarray, radius: float, blocked_segments: Sequence[SegmentLike] = (),
-                 patches: bool = True):
+                 patches: bool = True, band: tuple[float, float] | None = None):
         self.radius = float(radius)
+        self.band = None if band is None else (float(band[0]), float(band[1]))
         self.refusals = [r if isinstance(r, Refusal) else Refusal(*r) for r in blocked_segments]
         self.patches = bool(patches)
         extra = [refusal_patch(r, self.radius) for r in self.refusals] if patches else []
         self.n_patch_points = int(sum(len(e) for e in extra))
-        self.points = np.concatenate([np.asarray(points, dtype=np.float64).reshape(-1, 3), *extra])
+        points = np.concatenate([np.asarray(points, dtype=np.float64).reshape(-1, 3), *extra])
+        if self.band is not None:
+            points = points[(points[:, 2] >= self.band[0]) & (points[:, 2] <= self.band[1])]
+            points = points * np.array([1.0, 1.0, 0.0])
+        self.points = points
         self.tree = cKDTree(self.points) if len(self.points) else None
         self.blocked = {_segment_key(r.start, r.target) for r in self.refusals}
         self.blocked |= {_segment_key(r.target, r.start) for r in self.refusals}
@@ -104,6 +115,9 @@ class CollisionChecker:
         free = np.ones(len(starts), dtype=bool)
         if self.blocked:
             free &= [_segment_key(a, b) not in self.blocked for a, b in zip(starts, ends)]
+        if self.band is not None:
+            flat = np.array([1.0, 1.0, 0.0])
+            starts, ends = starts * flat, ends * flat
         lengths = np.linalg.norm(ends - starts, axis=1)
         todo = np.flatnonzero(free & (lengths >= 1e-9))
         if self.tree is None or len(todo) == 0:

@@ -71,9 +71,10 @@ from .budget import (
     SessionCost,
     check_limits,
     default_budget_bytes,
-    estimate_observe,
+    estimate_frame,
     estimate_plan,
     estimate_session,
+    plan_breakdown,
     process_rss_bytes,
 )
 from .errors import ServiceError
@@ -434,8 +435,8 @@ class Dispatcher:
         return cost
 
     def observe(self, hosted: Hosted, request: ObserveRequest, admitted: Admitted):
-        # A frame may bring its own intrinsics, up to 8.4 MP: more than the sensor's the session reserved.
-        self._check_call(hosted, estimate_observe(hosted.state.spec, int(request.depth.size)), "this frame",
+        # A frame may bring its own intrinsics (up to 8.4 MP) or be a cloud: more than the session reserved.
+        self._check_call(hosted, estimate_frame(hosted.state.spec, request), "this frame",
                          "send smaller frames")
         reply = hosted.state.integrate(request)
         if reply.integrated:
@@ -477,15 +478,14 @@ class Dispatcher:
 
     def state(self, hosted: Hosted, request: StateRequest, admitted: Admitted) -> StateReply:
         session = hosted.state
+        if request.include_gaussians:  # what a plan's first stages need: the occupancy prediction, the masks
+            parts = plan_breakdown(session.spec, session.spec.params, self.device)
+            self._check_call(hosted, max(parts["predict"], parts["gaussians"]), "the Imagined Gaussians", "ask without them")
         return StateReply(
-            session_id=session.session_id,
-            spec=session.spec,
-            n_frames=session.n_frames,
-            n_plans=session.n_plans,
-            last_seq=session.last_seq,
-            n_map_points=len(session.map),
-            current_pose=session.current_pose,
+            session_id=session.session_id, spec=session.spec, n_frames=session.n_frames, n_plans=session.n_plans,
+            last_seq=session.last_seq, n_map_points=len(session.map), current_pose=session.current_pose,
             map_points=session.map_points(request.max_points) if request.include_points else None,
+            **(session.imagined_gaussians(request.max_gaussians) if request.include_gaussians else {}),
         )
 
     def reset(self, hosted: Hosted, request: Any, admitted: Admitted) -> ResetReply:

@@ -22,7 +22,7 @@ from magician.schemas import PlanParams, depth_to_points
 from magician.service.gain import depth_threshold, depth_weight
 from magician.service.collision import CollisionChecker
 from magician.service.gaussians import build_gaussians
-from magician.service.pipeline import obstacle_points
+from magician.service.pipeline import body_band, obstacle_gaussians, obstacle_points
 from magician.service.proxies import ProxyPoints
 from magician.service.render import PLANNING_RENDER, render_batch
 
@@ -49,12 +49,17 @@ def replay_proxies(state, frames) -> ProxyPoints:
         proxies.integrate(depth, spec.sensor_intrinsics, pose, spec.sensor_range, points_world=inside)
         here = pose[:3, 3]
         joined = before is not None and np.linalg.norm(here - before) <= reach  # one move: the body swept between
-        proxies.sweep(before if joined else here, here, state.collision_radius)
+        radius = state.collision_radius
+        proxies.sweep(before if joined else here, here, radius, spec.action_space.body_band(radius))
         before = here
     return proxies
 
 
-def segment_free(points: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float) -> bool:
+def segment_free(points: np.ndarray, a: np.ndarray, b: np.ndarray, radius: float,
+                 band: tuple[float, float] | None = None) -> bool:
+    if band is not None:  # a cylinder body: the obstacles in its height band, horizontally
+        points = points[(points[:, 2] >= band[0]) & (points[:, 2] <= band[1])] * np.array([1.0, 1.0, 0.0])
+        a, b = a * np.array([1.0, 1.0, 0.0]), b * np.array([1.0, 1.0, 0.0])
     length = np.linalg.norm(b - a)
     if length < 1e-9 or len(points) == 0:
         return True
@@ -70,13 +75,15 @@ def naive_plan(state, frames, params: PlanParams):
     proxies = replay_proxies(state, frames)
     gaussians = build_gaussians(proxies, state.occupancy.predict(proxies), drop_hidden=state.occupancy.drops_hidden)
     radius = state.collision_radius
-    obstacles = obstacle_points(state.view(), radius / 2.0, gaussians.means)
-    refused = CollisionChecker(np.zeros((0, 3)), radius, state.refused_segments)  # only the refused moves
+    obstacles = obstacle_points(state.view(), radius / 2.0, obstacle_gaussians(gaussians))
+    refused = CollisionChecker(np.zeros((0, 3)), radius, state.refused_segments,  # only the refused moves
+                               band=body_band(state.view(), radius))
     d_th = depth_threshold(spec.bounds)
     camera = spec.planning_camera
     visited = {space.state_key(space.snap(pose)) for _, pose in frames}
     beams = [NaiveBeam([space.snap(state.current_pose)], [], [], gaussians.novelty.clone())]
     renders = 0
+    gamma = params.discount if params.discount is not None else spec.params.discount
     for depth in range(params.horizon):
         children = []
         for beam in beams:
@@ -84,7 +91,7 @@ def naive_plan(state, frames, params: PlanParams):
             moves = []
             for action, nxt in space.neighbours(beam.states[-1]):
                 pose = space.pose(nxt)
-                if not segment_free(obstacles, here[:3, 3], pose[:3, 3], radius):
+                if not segment_free(obstacles, here[:3, 3], pose[:3, 3], radius, body_band(state.view(), radius)):
                     continue
                 if not refused.segments_free(here[None, :3, 3], pose[None, :3, 3])[0]:
                     continue
@@ -102,7 +109,7 @@ def naive_plan(state, frames, params: PlanParams):
                 novelty = beam.novelty.clone()
                 novelty[out.seen_gaussian] = 0.0
                 children.append(NaiveBeam(beam.states + [nxt], beam.actions + [action], beam.gains + [gain],
-                                          novelty, beam.total + params.discount**depth * gain))
+                                          novelty, beam.total + gamma**depth * gain))
         if not children:
             break
         children.sort(key=lambda c: -c.total)  # stable: ties keep (beam, move) order

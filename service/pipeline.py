@@ -49,12 +49,38 @@ def render_effects(
 
 
 def obstacle_points(view: SessionView, voxel: float, extra: torch.Tensor | None = None) -> np.ndarray:
-    """Observed surface points (one per ``voxel`` metres) plus ``extra`` [K, 3] points (the occupied
-    Gaussian centres), as [M, 3] float64 for the collision checker."""
+    """Observed surface points (one per ``voxel`` metres) plus ``extra`` [K, 3] points (the centres of
+    the Gaussians that count as obstacles), as [M, 3] float64 for the collision checker."""
     points = view.map.thinned(voxel)
     if extra is not None:
         points = torch.cat([points, extra.to(points.device)])
     return points.cpu().numpy().astype(np.float64)
+
+
+OBSTACLE_OPACITY = 0.7
+"""An Imagined Gaussian blocks a move only when its opacity (the model's occupancy) is at least this.
+The weakest ones, 0.5-0.7, are guesses into space the robot has hardly seen: the geometric prior's
+shell past a door jamb filled the doorways of the indoor floors with them, so no plan led out of an
+explored room (indoor_simple: 3 of the 4 door crossings the robot could drive were blocked at 0.5,
+none at 0.7). An obstacle the map missed is still caught: the robot's safety layer refuses the move
+and the refusal blocks it from then on."""
+
+
+def obstacle_gaussians(gaussians: ImaginedGaussians) -> torch.Tensor:
+    """[K, 3] centres of the Gaussians that count as obstacles (see :data:`OBSTACLE_OPACITY`)."""
+    return gaussians.means[gaussians.opacities >= OBSTACLE_OPACITY]
+
+
+def body_band(view: SessionView, radius: float) -> tuple[float, float] | None:
+    """The height band of a cylinder body in which the map's obstacles block a move, or ``None`` for a
+    sphere body. Its bottom is raised by one proxy spacing above the body's: the map cannot tell an
+    obstacle that low from the floor, and the Imagined Gaussians of the floor's own shell lie there
+    (with the body's true bottom they blocked every doorway of the indoor floors)."""
+    band = view.spec.action_space.body_band(radius)
+    if band is None:
+        return None
+    bottom, top = band
+    return min(bottom + view.proxies.spacing, top), top
 
 
 def collision_checker(view: SessionView, gaussians: ImaginedGaussians | None = None) -> CollisionChecker:
@@ -65,13 +91,14 @@ def collision_checker(view: SessionView, gaussians: ImaginedGaussians | None = N
     from the current position that the map and the refused segments leave free, this plan goes without
     the patches (the refused segments themselves stay blocked both ways)."""
     radius = view.collision_radius
-    extra = None if gaussians is None else gaussians.means
+    extra = None if gaussians is None else obstacle_gaussians(gaussians)
     points = obstacle_points(view, radius / 2.0, extra)
-    checker = CollisionChecker(points, radius, view.refused_segments)
+    band = body_band(view, radius)
+    checker = CollisionChecker(points, radius, view.refused_segments, band=band)
     if checker.n_patch_points:
         starts, ends = root_translations(view)
         if len(ends) and not checker.segments_free(starts, ends).any():
-            bare = CollisionChecker(points, radius, view.refused_segments, patches=False)
+            bare = CollisionChecker(points, radius, view.refused_segments, patches=False, band=band)
             if bare.segments_free(starts, ends).any():
                 return bare
     return checker
@@ -95,7 +122,8 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
     result = beam_search(
         space, space.snap(view.current_pose), gaussians.novelty,
         lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range, blocks),
-        checker, beam_width, horizon, frozenset(visited_keys(space, view.camera_poses)), params.discount,
+        checker, beam_width, horizon, frozenset(visited_keys(space, view.camera_poses)),
+        params.discount if params.discount is not None else spec.params.discount,  # None: the session's
         stop=view.stop.status,
     )
     best = result.best

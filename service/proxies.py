@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -101,6 +101,14 @@ class ProxyConfig:
                      "max_surface_distance_factor", "surface_sample_factor"):
             if not getattr(self, name) >= 0.0:
                 raise ValueError(f"{name} must be >= 0 (in proxy spacings), got {getattr(self, name)}")
+
+
+class DepthView(NamedTuple):
+    """One pinhole depth image of a frame, posed (see :meth:`ProxyPoints.integrate` for the conventions)."""
+
+    depth: torch.Tensor | np.ndarray  # [H, W] float32 z-depth, metres
+    intrinsics: Intrinsics
+    T_wc: torch.Tensor | np.ndarray  # [4, 4] camera-to-world
 
 
 class FrameUpdate(NamedTuple):
@@ -294,10 +302,12 @@ class ProxyPoints:
         threshold = self.config.score_threshold * n_in_frustum.to(torch.float32)
         return (n_in_frustum > 0) & (n_behind.to(torch.float32) < threshold)
 
-    def sweep(self, start: np.ndarray, end: np.ndarray, radius: float) -> torch.Tensor:
+    def sweep(self, start: np.ndarray, end: np.ndarray, radius: float,
+              band: tuple[float, float] | None = None) -> torch.Tensor:
         """Mark free the points within ``radius`` metres of the segment ``start`` → ``end`` [3]
         (world metres): space the robot's body has been in. Returns the [P] bool mask of the
-        points this call newly marked.
+        points this call newly marked. With ``band`` (bottom, top) z the body is a vertical
+        cylinder: the points in that band within ``radius`` of the segment horizontally.
 
         Carving alone never frees the space right around the camera: the frustum is narrow near its
         apex and points beside or behind the camera are never in view. There the geometric prior
@@ -307,14 +317,20 @@ class ProxyPoints:
         """
         if not radius > 0:
             return torch.zeros(len(self), dtype=torch.bool, device=self.device)
-        a = torch.as_tensor(np.asarray(start, dtype=np.float64), dtype=torch.float32, device=self.device)
-        b = torch.as_tensor(np.asarray(end, dtype=np.float64), dtype=torch.float32, device=self.device)
+        flat = np.array([1.0, 1.0, 0.0 if band is not None else 1.0])
+        a = torch.as_tensor(np.asarray(start, dtype=np.float64) * flat, dtype=torch.float32, device=self.device)
+        b = torch.as_tensor(np.asarray(end, dtype=np.float64) * flat, dtype=torch.float32, device=self.device)
+        positions = self.positions * torch.as_tensor(flat, dtype=torch.float32, device=self.device)
         ab = b - a
         length2 = float(ab @ ab)
-        relative = self.positions - a
+        relative = positions - a
         t = (relative @ ab / length2).clamp(0.0, 1.0) if length2 > 0 else torch.zeros(len(self), device=self.device)
         distance = torch.linalg.vector_norm(relative - t[:, None] * ab, dim=1)
-        newly = (distance < radius) & ~self.swept
+        inside = distance < radius
+        if band is not None:
+            z = self.positions[:, 2]
+            inside &= (z >= band[0]) & (z <= band[1])
+        newly = inside & ~self.swept
         self.swept |= newly
         return newly
 
@@ -346,34 +362,50 @@ class ProxyPoints:
         and turn into +inf or a depth that is neither surface. Everything is computed before any
         state changes, so a frame that raises leaves the state as it was.
         """
-        depth_t = torch.as_tensor(depth, device=self.device)
-        if depth_t.shape != (intrinsics.height, intrinsics.width):
-            raise ValueError(f"depth shape {list(depth_t.shape)} does not match intrinsics "
-                             f"(height, width) = {[intrinsics.height, intrinsics.width]}")
+        view = self._checked_view(DepthView(depth, intrinsics, T_wc))
         if not sensor_range > 0:
             raise ValueError(f"sensor_range must be > 0 metres, got {sensor_range}")
-        T = torch.as_tensor(T_wc, dtype=torch.float64, device=self.device)
-        if T.shape != (4, 4):
-            raise ValueError(f"T_wc must be 4x4, got {list(T.shape)}")
-        in_frustum, behind, signed, vote_index, vote_bin = self._carve(depth_t.to(torch.float32), intrinsics, T,
-                                                                       sensor_range)
-        occlusion = torch.where(behind, signed.clamp_min(0.0), torch.full_like(signed, math.inf))
-        n_in_frustum = self.n_in_frustum + in_frustum.to(torch.int32)
-        n_behind = self.n_behind + behind.to(torch.int32)
-        carved_after = self._carved(n_in_frustum, n_behind) | self.swept
-
         if points_world is None:
-            depth_np = depth_t.detach().cpu().numpy().astype(np.float32, copy=False)
-            points = depth_to_points(depth_np, intrinsics, T.cpu().numpy(), max_range=sensor_range)
+            depth_np = view.depth.detach().cpu().numpy().astype(np.float32, copy=False)
+            points = depth_to_points(depth_np, intrinsics, view.T_wc.cpu().numpy(), max_range=sensor_range)
             points_world = points[self.bounds.contains(points)]
+        return self.integrate_views([view], sensor_range, points_world)
+
+    def integrate_views(self, views: Sequence[DepthView], sensor_range: float,
+                        points_world: torch.Tensor | np.ndarray | None) -> FrameUpdate:
+        """Update every point's state with one frame seen through several pinhole depth views (a
+        point cloud's cube of views, :mod:`.point_cloud`; a depth frame is one view).
+
+        Each view carves, counts and votes as :meth:`integrate` describes for one depth frame (the
+        counts add up over the views: views that do not overlap count a point at most once); the
+        distances to the surface come from ``points_world`` [M, 3], the frame's world points inside
+        the bounds. All-or-nothing like :meth:`integrate`.
+        """
+        if not sensor_range > 0:
+            raise ValueError(f"sensor_range must be > 0 metres, got {sensor_range}")
+        views = [self._checked_view(view) for view in views]
+        in_frustum = torch.zeros(len(self), dtype=torch.bool, device=self.device)
+        n_in_frustum, n_behind, occlusion = self.n_in_frustum, self.n_behind, self.occlusion_depth
+        votes = []
+        for depth, intrinsics, T in views:
+            seen, behind, signed, vote_index, vote_bin = self._carve(depth.to(torch.float32), intrinsics, T,
+                                                                     sensor_range)
+            in_frustum |= seen
+            n_in_frustum = n_in_frustum + seen.to(torch.int32)
+            n_behind = n_behind + behind.to(torch.int32)
+            occlusion = torch.minimum(occlusion, torch.where(behind, signed.clamp_min(0.0),
+                                                             torch.full_like(signed, math.inf)))
+            votes.append((vote_index, vote_bin))
+        carved_after = self._carved(n_in_frustum, n_behind) | self.swept
         new_distance, candidates = self._surface_distances(points_world, skip=carved_after)
 
         # Commit.
         self.n_in_frustum = n_in_frustum
         self.n_behind = n_behind
         self.ever_in_view |= in_frustum
-        self.occlusion_depth = torch.minimum(self.occlusion_depth, occlusion)
-        self.view_hist.view(len(self), -1)[vote_index, vote_bin] = True
+        self.occlusion_depth = occlusion
+        for vote_index, vote_bin in votes:
+            self.view_hist.view(len(self), -1)[vote_index, vote_bin] = True
         surface_changed = torch.zeros_like(in_frustum)
         if candidates is not None:
             old = self.surface_distance[candidates]
@@ -382,6 +414,18 @@ class ProxyPoints:
             surface_changed[candidates] = closer
         n_points = 0 if points_world is None else int(points_world.shape[0])
         return FrameUpdate(in_frustum=in_frustum, surface_changed=surface_changed, n_points=n_points)
+
+    def _checked_view(self, view: DepthView) -> DepthView:
+        """``view`` with its depth and pose as tensors on this device, shapes checked."""
+        depth = torch.as_tensor(view.depth, device=self.device)
+        intrinsics = view.intrinsics
+        if depth.shape != (intrinsics.height, intrinsics.width):
+            raise ValueError(f"depth shape {list(depth.shape)} does not match intrinsics "
+                             f"(height, width) = {[intrinsics.height, intrinsics.width]}")
+        T = torch.as_tensor(view.T_wc, dtype=torch.float64, device=self.device)
+        if T.shape != (4, 4):
+            raise ValueError(f"T_wc must be 4x4, got {list(T.shape)}")
+        return DepthView(depth, intrinsics, T)
 
     def _carve(self, depth: torch.Tensor, intrinsics: Intrinsics, T: torch.Tensor, sensor_range: float):
         """Frustum mask, carving vote and view-histogram votes of one frame (no state change)."""

@@ -30,7 +30,8 @@ from magician.schemas import (
 from .collision import Refusal
 from .errors import ServiceError
 from .occupancy import GeometricOccupancy, ObservedFrame, OccupancyModel
-from .proxies import ProxyPoints, proxy_count
+from .point_cloud import cloud_frame
+from .proxies import DepthView, ProxyPoints, proxy_count
 from .session_view import PlanOutcome, PlanUpdate, SessionView, StopSignal, Strategy
 from .surface_map import SurfaceMap
 
@@ -110,26 +111,21 @@ class SessionState:
         return self.camera_poses[-1] if self.camera_poses else None
 
     def integrate(self, request: ObserveRequest) -> ObserveReply:
-        """Back-project one posed depth frame into the surface map.
+        """Integrate one posed frame (a depth image, or a point cloud) into the surface map and the
+        proxies.
 
         A ``seq`` seen before is acknowledged (``integrated=False``) without touching the state.
         """
         if request.seq in self._recent_seqs:
             return self._observe_reply(request.seq, integrated=False, n_valid=0, n_added=0)
-        intrinsics = request.intrinsics or self.spec.sensor_intrinsics
-        depth = request.depth_metres()
-        try:
-            check_depth_shape(depth, intrinsics)
-        except ValueError as exc:
-            source = "the request's intrinsics" if request.intrinsics else "the session's sensor_intrinsics"
-            raise ServiceError(ErrorCode.INVALID_ARGUMENT, f"depth: {exc} (from {source})") from None
-        points = depth_to_points(depth, intrinsics, request.pose, max_range=self.spec.sensor_range)
+        views, points = self._frame_views(request)
         inside = points[self.spec.bounds.contains(points)]
         move = self._learn_refused_move(request.pose, request.last_move)
-        # Commit: proxies.integrate and map.add are each all-or-nothing, the rest cannot fail.
+        # Commit: proxies.integrate_views and map.add are each all-or-nothing, the rest cannot fail.
         inside_t = torch.from_numpy(inside).to(self.device)
-        update = self.proxies.integrate(depth, intrinsics, request.pose, self.spec.sensor_range, points_world=inside_t)
-        swept = self.proxies.sweep(*self._body_path(request.pose), self.collision_radius)
+        update = self.proxies.integrate_views(views, self.spec.sensor_range, inside_t)
+        radius = self.collision_radius
+        swept = self.proxies.sweep(*self._body_path(request.pose), radius, self.spec.action_space.body_band(radius))
         self.occupancy.observe(self.proxies, ObservedFrame(update, swept, np.asarray(request.pose, dtype=np.float64)))
         n_added = self.map.add(inside_t)
         self.camera_poses.append(np.array(request.pose, dtype=np.float64))
@@ -139,6 +135,22 @@ class SessionState:
         self._remember_seq(request.seq)
         self._commit_move(move, reported=request.last_move is not None)
         return self._observe_reply(request.seq, integrated=True, n_valid=int(points.shape[0]), n_added=n_added)
+
+    def _frame_views(self, request: ObserveRequest) -> tuple[list[DepthView], np.ndarray]:
+        """The frame as posed pinhole depth views, and its world points within range [M, 3]: the
+        depth image itself, or a point cloud's cube of views (:mod:`.point_cloud`)."""
+        if request.points is not None:
+            cloud = cloud_frame(request.points, request.pose, request.points_frame or "world", self.spec.sensor_range)
+            return cloud.views, cloud.points
+        intrinsics = request.intrinsics or self.spec.sensor_intrinsics
+        depth = request.depth_metres()
+        try:
+            check_depth_shape(depth, intrinsics)
+        except ValueError as exc:
+            source = "the request's intrinsics" if request.intrinsics else "the session's sensor_intrinsics"
+            raise ServiceError(ErrorCode.INVALID_ARGUMENT, f"depth: {exc} (from {source})") from None
+        points = depth_to_points(depth, intrinsics, request.pose, max_range=self.spec.sensor_range)
+        return [DepthView(depth, intrinsics, request.pose)], points
 
     def _body_path(self, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The segment the robot's body swept to reach ``pose``: from the last frame's camera centre
@@ -266,6 +278,29 @@ class SessionState:
             index = torch.linspace(0, len(points) - 1, max_points, device=points.device).round().long()
             points = points[index]
         return points.cpu().numpy()
+
+    def imagined_gaussians(self, max_gaussians: int) -> dict:
+        """The Imagined Gaussians a plan made now would score views with, as the ``StateReply`` fields
+        ``n_gaussians`` (all of them), ``gaussian_means`` [G, 3], ``gaussian_opacities`` [G],
+        ``gaussian_novelty`` [G] (float32; at most ``max_gaussians``, evenly strided, deterministic)
+        and ``gaussian_scale`` (metres). Before any frame there are none. The occupancy prediction it
+        needs is the one the next plan reuses (cached until the next frame)."""
+        from .gaussians import build_gaussians
+
+        occupancy = (self.occupancy.predict(self.proxies) if self.current_pose is not None
+                     else torch.zeros(len(self.proxies), device=self.device))  # before any frame: none occupied
+        gaussians = build_gaussians(self.proxies, occupancy, drop_hidden=self.occupancy.drops_hidden)
+        total = len(gaussians)
+        index = None
+        if total > max_gaussians:
+            index = torch.linspace(0, total - 1, max_gaussians, device=gaussians.means.device).round().long()
+
+        def subsample(tensor: torch.Tensor) -> np.ndarray:
+            return (tensor if index is None else tensor[index]).to(torch.float32).cpu().numpy()
+
+        return {"n_gaussians": total, "gaussian_means": subsample(gaussians.means),
+                "gaussian_opacities": subsample(gaussians.opacities), "gaussian_novelty": subsample(gaussians.novelty),
+                "gaussian_scale": float(gaussians.scale)}
 
     STATE_FORMAT = 1
     """Version of :meth:`state_dict`'s layout; a snapshot of another version is refused."""

@@ -15,10 +15,12 @@ import numpy as np
 
 from magician.schemas import Beam, PlanParams, PlanStats, PlanStatus
 
+from .fisher import plan_fisher
 from .frontier import frontier_reach, frontier_search
 from .gaussians import build_gaussians
 from .pipeline import collision_checker, plan_beam_search, root_exits
 from .plan_reply import plan_outcome, visited_keys
+from .scone import plan_scone
 from .session_view import PlanOutcome, SessionView, Strategy
 
 
@@ -111,9 +113,11 @@ def plan_frontier(view: SessionView, params: PlanParams, return_beams: bool = Fa
 
 
 STRATEGIES: dict[str, Strategy] = {
-    "magician": plan_magician,
-    "greedy": plan_greedy,
-    "frontier": plan_frontier,
     "random": plan_random,
+    "scone": plan_scone,
+    "greedy": plan_greedy,
+    "fisher": plan_fisher,
+    "frontier": plan_frontier,
+    "magician": plan_magician,
 }
 """Strategy name -> plan function (DESIGN §7), one for each of ``STRATEGY_NAMES``."""

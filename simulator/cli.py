@@ -55,12 +55,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     run = sub.add_parser("run", help="run one closed-loop episode against a daemon",
-                         description="Run one closed-loop episode and write result.json and episode.png.")
+                         description="Run one closed-loop episode and write result.json, episode.png "
+                         "and plans.json (each plan's path and beams, for magician-sim replay).")
     add_episode_arguments(run, steps=100)
     run.add_argument("--connect", default=DEFAULT_ENDPOINT, help="daemon endpoint (default: %(default)s)")
     run.add_argument("--planner", default="default", help="planner name of the daemon (default: %(default)s)")
     run.add_argument("--out", default="runs/episode", help="output folder (default: %(default)s)")
     run.add_argument("--wait", type=float, default=30.0, help="seconds to wait for the daemon (default: %(default)s)")
+    from .viz import viz_argument  # --viz: the live viewer (README "Live viewer"); rerun is optional
+
+    run.add_argument("--viz", type=viz_argument, default=None, metavar="SPEC",
+                     help="show the episode live in rerun: save:FILE.rrd records it, serve[:PORT] serves the web "
+                     "viewer on loopback (needs pip install 'magician[viz]')")
+    run.add_argument("--bag", default=None, metavar="OUT",
+                     help="also write the episode as a ROS 2 bag folder OUT: depth, CameraInfo, poses, TF, planned "
+                     "paths (needs rosbags: pip install 'magician[ros]'; see docs/ros2.md)")
 
     spec = sub.add_parser(
         "spec", help="write the scene spec of a scene (edit it, pass it back with --spec)",
@@ -83,9 +92,21 @@ def build_parser() -> argparse.ArgumentParser:
                       help="planar: metres the camera centre keeps from surfaces along every move (default: %(default)s)")
     spec.add_argument("--step", type=float, default=defaults.PLANAR_STEP, help="planar: forward move, metres (default: %(default)s)")
     spec.add_argument("--turn-deg", type=float, default=defaults.PLANAR_TURN_DEG, help="planar: turn angle, degrees (default: %(default)s)")
+    spec.add_argument("--body", choices=("cylinder", "sphere"), default="cylinder",
+                      help="planar: collision body, a column from the floor to the camera or a sphere round the camera "
+                      "(default: %(default)s)")
     spec.add_argument("--pitch-deg", type=float, default=defaults.PLANAR_PITCH_DEG, help="planar: camera elevation, degrees (default: %(default)s)")
+    from .bag_session import add_bag2session_arguments  # magician-sim bag2session (docs/ros2.md)
+
+    add_bag2session_arguments(sub.add_parser(
+        "bag2session", help="feed a ROS bag's posed depth frames to a planner session and print its plans",
+        description="Read depth (sensor_msgs/Image), intrinsics (CameraInfo) and the camera pose (PoseStamped or TF) "
+        "from a ROS 1/2 bag, time-synchronised, send them to a new session and print the plan after each frame."))
     for p in (run, spec):
         p.add_argument("--log-level", default="warning", choices=("debug", "info", "warning", "error"))
+    from .replay import add_replay_parser  # magician-sim replay RESULTS_DIR
+
+    add_replay_parser(sub)
     return parser
 
 
@@ -109,7 +130,8 @@ def episode_config(args):
     return EpisodeConfig(steps=args.steps, start=args.start, strategy=args.strategy, seed=args.seed,
                          horizon=args.horizon, beam_width=args.beam_width, execute_steps=args.execute_steps,
                          plan_timeout=args.plan_timeout, pose_noise_m=args.pose_noise[0],
-                         pose_noise_deg=args.pose_noise[1], occupancy=args.occupancy)
+                         pose_noise_deg=args.pose_noise[1], occupancy=args.occupancy,
+                         return_beams=True)  # plans.json keeps them for replay, a viewer draws them
 
 
 def write_outputs(result, scene, out: str | Path) -> tuple[Path, Path]:
@@ -181,7 +203,7 @@ def write_spec(args) -> int:
             scene_name, mesh = scene_mesh(name, args.up_axis, args.seed)
             spec = auto_spec(mesh, scene_name, seed=args.seed, clearance=args.clearance, robot=args.robot,
                              camera_height=args.camera_height, robot_radius=args.robot_radius, step=args.step,
-                             turn_deg=args.turn_deg, pitch_deg=args.pitch_deg)
+                             turn_deg=args.turn_deg, pitch_deg=args.pitch_deg, body=args.body)
     except ValueError as exc:
         print(f"magician-sim spec: {exc}", file=sys.stderr)
         return 2
@@ -198,24 +220,45 @@ def main(argv=None) -> int:
     logging.basicConfig(level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.command == "spec":
         return write_spec(args)
+    if args.command == "bag2session":
+        from .bag_session import bag2session
+
+        return bag2session(args)
+
+    if args.command == "replay":
+        from .replay import run_replay
+
+        return run_replay(args)
 
     from magician.client import PlannerClient, PlannerError
 
     from .episode import run_episode
     from .plots import summary_table
+    from .replay import PLANS_FILE, PlanLog
+    from .viz import open_episode_viz
 
     check_name(args.planner)
+    from .bag_session import bag_observers
+
+    observers = bag_observers(args.bag)  # run --bag OUT: the episode as a ROS 2 bag (checked before the work)
     scene, gt = prepare_scene(args)
+    plan_log = PlanLog()  # plans.json, for magician-sim replay
+    viz = open_episode_viz(args.viz, scene, f"{scene.name} start {args.start} {args.strategy}")
+    observers = [*observers, plan_log, *([viz] if viz else [])]
     try:
         with PlannerClient(connect=args.connect, planner=args.planner) as client:
             client.wait_until_ready(timeout=args.wait)
-            result = run_episode(client, scene, gt, episode_config(args), progress=not args.no_progress)
+            result = run_episode(client, scene, gt, episode_config(args), progress=not args.no_progress,
+                                 observers=observers)
     except PlannerError as exc:
         print(f"magician-sim: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     json_path, png = write_outputs(result, scene, args.out)
+    plan_log.save(Path(args.out) / PLANS_FILE)
     print(summary_table(episode_rows(result, scene)))
     print(f"wrote {json_path} and {png}")
+    if viz is not None:
+        viz.recording.serve_until_interrupted()  # --viz serve: the web viewer stays up until Ctrl-C
     return 0
 
 

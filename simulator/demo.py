@@ -1,4 +1,5 @@
-"""``magician``: the umbrella command. ``magician demo`` runs the whole system on one machine.
+"""``magician``: the umbrella command. ``magician demo`` runs the whole system on one machine;
+``magician viewer`` attaches a live 3-D viewer to a running session (:mod:`.viewer`).
 
 The demo starts ``magician-service`` as a child process on a free loopback port, waits for its
 liveliness token, runs a closed-loop episode on the built-in scene over real Zenoh, prints a
@@ -64,6 +65,9 @@ def build_parser() -> argparse.ArgumentParser:
     add_episode_arguments(demo, steps=30)
     demo.add_argument("--device", default="auto", choices=("cpu", "cuda", "auto"), help="planner device (default: %(default)s)")
     demo.add_argument("--out", default="runs/demo", help="output folder (default: %(default)s)")
+    from .viewer import add_viewer_parser  # magician viewer: watch a running session (README "Live viewer")
+
+    add_viewer_parser(sub)
     return parser
 
 
@@ -71,6 +75,10 @@ def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     if args.command == "demo":
         return run_demo(args)
+    if args.command == "viewer":
+        from .viewer import run_viewer
+
+        return run_viewer(args)
     return 2
 
 

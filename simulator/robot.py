@@ -5,9 +5,9 @@ A real robot has a safety controller; ours checks each move against the true mes
 - :class:`Robot` (the drone) uses Embree rays (no distance queries): the segment must not cross the
   surface, and the end point must keep ``clearance`` metres from it and must not lie inside a
   closed solid.
-- :class:`PlanarRobot` (a wheeled robot) is a sphere of ``radius`` around the camera centre swept
-  along the move, i.e. a capsule: the move is refused when the exact distance from the segment to
-  the mesh is below the radius. Turning in place is always allowed.
+- :class:`PlanarRobot` (a wheeled robot) is a vertical cylinder from just above the floor to the
+  camera (:mod:`.robot_body`, FCL) swept along the move; or, with ``body="sphere"``, a sphere round
+  the camera centre swept into a capsule. Turning in place is always allowed.
 """
 
 from __future__ import annotations
@@ -186,39 +186,58 @@ def segment_triangle_distance(a: np.ndarray, b: np.ndarray, triangles: np.ndarra
 
 
 class PlanarRobot(Robot):
-    """A wheeled robot: a sphere of ``radius`` around the camera centre (at camera height).
+    """A wheeled robot: with ``body="cylinder"`` (what scene specs build, see
+    :class:`~.scenes.spec.PlanarRobotSpec`) a vertical cylinder of ``radius`` from just above the floor
+    (``bottom``) up to ``radius`` above the camera; with ``body="sphere"`` (this class's default, the
+    body before issue 12) a sphere of ``radius`` round the camera centre.
 
-    A move from ``a`` to ``b`` sweeps that sphere along the segment, a capsule. It is refused
-    exactly when some triangle of the true mesh comes closer than ``radius`` to the segment
+    **Cylinder.** A move sweeps the column horizontally; :class:`~.robot_body.CylinderBody` decides it
+    exactly with FCL. A table is an obstacle whatever its height, as for a real base; a gap narrower
+    than ``2 * radius`` is never driven through.
+
+    **Sphere.** A move from ``a`` to ``b`` sweeps the sphere along the segment, a capsule. It is
+    refused exactly when some triangle of the true mesh comes closer than ``radius`` to the segment
     (which includes crossing a wall, and ending inside a solid, whose surface the segment then
     crosses). The test is exact, not sampled: triangles whose bounding box is within ``radius`` of
     the segment's bounding box are candidates, and their exact segment-triangle distance decides
-    (:func:`segment_triangle_distance`). A gap narrower than ``2 * radius`` (a doorway, two pieces
-    of furniture) is therefore never driven through, and a thin pole cannot slip between probes.
-    Turning in place (same position) is always allowed: the robot already stands there.
+    (:func:`segment_triangle_distance`). Only what reaches within ``radius`` of the camera height
+    counts: a low table whose top is further than ``radius`` below the camera does not block it.
 
-    Only what reaches within ``radius`` of the camera height counts: a low table whose top is
-    further than ``radius`` below the camera does not block the robot (a simplification of a real
-    base; pick ``radius`` and the camera height with that in mind).
+    Turning in place (same position) is always allowed: the robot already stands there.
 
     Args:
         mesh: the scene.
-        radius: metres the camera centre keeps from the surface along every move.
+        radius: metres the body keeps from the surface along every move.
         caster: an existing :class:`RayCaster` of the same mesh (used for the "inside a solid" test
             of :meth:`positions_are_free`).
+        body: ``"cylinder"`` or ``"sphere"``.
+        bottom: cylinder only: z of the body's bottom, metres (the floor plus
+            :data:`~.robot_body.GROUND_CLEARANCE`); required for a cylinder.
+        camera_height: cylinder only: the camera's z; the body's top is ``radius`` above it.
     """
 
     MAX_PAIRS = 1 << 20
     """Candidate (segment, triangle) pairs evaluated per numpy batch (bounds temporary memory)."""
 
-    def __init__(self, mesh: trimesh.Trimesh, radius: float = 0.3, caster: Optional[RayCaster] = None):
+    def __init__(self, mesh: trimesh.Trimesh, radius: float = 0.3, caster: Optional[RayCaster] = None,
+                 body: str = "sphere", bottom: Optional[float] = None, camera_height: Optional[float] = None):
         if not radius > 0:
             raise ValueError(f"robot radius must be > 0 metres, got {radius}")
+        if body not in ("cylinder", "sphere"):
+            raise ValueError(f"robot body must be 'cylinder' or 'sphere', got {body!r}")
         super().__init__(mesh, clearance=radius, caster=caster)
         self.radius = float(radius)
+        self.body = body
         self._triangles = np.asarray(mesh.triangles, dtype=np.float64)
         self._lo = self._triangles.min(axis=1)
         self._hi = self._triangles.max(axis=1)
+        self._cylinder = None
+        if body == "cylinder":
+            if bottom is None or camera_height is None:
+                raise ValueError("a cylinder body needs its bottom and the camera height (world z, metres)")
+            from .robot_body import CylinderBody
+
+            self._cylinder = CylinderBody(mesh, radius, float(bottom), float(camera_height) + radius)
 
     def distances(self, a: np.ndarray, b: Optional[np.ndarray] = None, reach: Optional[float] = None) -> np.ndarray:
         """Exact distance [N] from each segment ``a[i] b[i]`` (or point ``a[i]``) to the mesh, metres.
@@ -247,21 +266,31 @@ class PlanarRobot(Robot):
             np.minimum.at(out, seg, np.where(d <= reach, d, np.inf))
         return out
 
-    def positions_are_free(self, points: np.ndarray) -> np.ndarray:
-        """Mask [N]: the points [N, 3] are at least ``radius`` from the mesh (exact) and outside solids."""
+    def clear_of(self, points: np.ndarray, margin: float) -> np.ndarray:
+        """Mask [N]: the body standing at each point [N, 3], grown by ``margin`` metres, touches nothing
+        (a cheap sufficient test for every move shorter than ``margin``)."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        free = self.distances(points) >= self.radius
+        if self._cylinder is not None:
+            return self._cylinder.segments_free(points, points, inflate=margin)
+        return self.distances(points, reach=self.radius + margin) >= self.radius + margin
+
+    def positions_are_free(self, points: np.ndarray) -> np.ndarray:
+        """Mask [N]: the body at the points [N, 3] touches no surface (exact) and they are outside solids."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        free = self.segments_are_free(points, points)
         if free.any():
             _, inside = self._probe(points[free])
             free[np.flatnonzero(free)[inside]] = False
         return free
 
     def segments_are_free(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Mask [N]: the capsule of ``radius`` around each segment ``a[i] b[i]`` touches no triangle."""
+        """Mask [N]: the body swept along each segment ``a[i] b[i]`` touches no triangle."""
+        if self._cylinder is not None:
+            return self._cylinder.segments_free(a, b)
         return self.distances(a, b) >= self.radius
 
     def segment_is_free(self, a: np.ndarray, b: np.ndarray) -> bool:
-        """True when the move ``a`` -> ``b`` keeps ``radius`` from the mesh all along (exact)."""
+        """True when the body swept from ``a`` to ``b`` touches nothing (exact)."""
         return bool(self.segments_are_free(np.asarray(a)[None], np.asarray(b)[None])[0])
 
     def try_move(self, T_from: np.ndarray, T_to: np.ndarray) -> bool:

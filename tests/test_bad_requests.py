@@ -136,7 +136,7 @@ CASES = [
          lambda ctx: pk(observe_body(depth={"dtype": "complex64", "shape": [H, W], "data": b"\0" * (H * W * 8)})),
          ErrorCode.INVALID_ARGUMENT, "not allowed"),
     Case("missing fields", "observe", lambda ctx: pk({"protocol_version": PROTOCOL_VERSION, "seq": 1}),
-         ErrorCode.INVALID_ARGUMENT, "depth: Field required"),
+         ErrorCode.INVALID_ARGUMENT, "pose: Field required"),  # depth or points: one of two, neither required
     Case("unknown field", "observe", lambda ctx: pk(observe_body(colour="red")),
          ErrorCode.INVALID_ARGUMENT, "colour: Extra inputs are not permitted"),
     Case("garbage bytes", "observe", lambda ctx: b"\xc1\xc1 not msgpack",
@@ -231,7 +231,7 @@ def test_validation_errors_are_listed_in_details(client, good_session):
     ok, body = raw_call(client.zenoh_session, session_key(client.planner, good_session.id, "observe"),
                         pk({"protocol_version": PROTOCOL_VERSION, "token": good_session.token}))
     assert not ok
-    assert {e["loc"] for e in body["details"]["errors"]} == {"seq", "depth", "pose"}
+    assert {e["loc"] for e in body["details"]["errors"]} == {"seq", "pose"}
 
 
 def test_empty_payload_means_all_defaults(client):

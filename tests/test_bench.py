@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from magician.simulator.bench import report, report_rows, report_tables
+from magician.simulator.scenes import load_scene
 from magician.simulator.bench.config import (
     SUITES,
     BenchConfigError,
@@ -92,7 +93,7 @@ def test_quick_suite_tables_follow_the_supplementary_layout(quick):
                     "Std of the final coverage", "Novel-view coverage", "Refused moves", "Plan time"):
         assert heading in tables
     assert "| **Average** (outdoor) |" in tables and "| **Average** (indoor) |" in tables
-    assert "| Scene | magician | greedy | frontier | random |" in tables
+    assert "| Scene | random | greedy | frontier | magician |" in tables
 
 
 def test_quick_suite_figures_are_pngs_linked_from_the_index(quick):
@@ -250,12 +251,15 @@ def test_an_interrupt_keeps_the_finished_runs_and_stops_the_daemon(tmp_path, cac
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "magician.simulator.bench", "--suite", "quick", "--scenes", "statue",
            "--strategies", "random", "magician", "--steps", "40", "--no-novel-views", *common(out, cache)]
-    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # A shell that starts the test suite in the background (nohup, `cmd &`, some CI runners) hands its
+    # children SIGINT ignored, and Python then installs no KeyboardInterrupt handler: the bench
+    # finished both runs with code 0. A user's Ctrl-C reaches a bench started from a terminal, so
+    # the child starts with SIGINT at its default, as there.
+    process = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     planner = f"bench-{process.pid}"
     deadline = time.monotonic() + 180
     # The random run finishes first and the report is rewritten; then the magician run is under way.
-    # Signalling before the report is written lost the signal on a loaded CI machine (the process
-    # finished both runs with code 0), so the test waits for the report too.
     while time.monotonic() < deadline and not ((out / "results.jsonl").exists() and (out / "index.md").exists()):
         time.sleep(0.5)
     assert (out / "results.jsonl").exists(), "no run finished in time"
@@ -306,9 +310,26 @@ def test_a_run_key_does_not_depend_on_how_a_default_was_spelt():
 
     class Scene:
         name, hash = "statue", "abc"
+        spec = load_scene("statue").spec
 
     assert Run("statue", "magician", 0, 8, 0, spelt).key(Scene) == Run("statue", "magician", 0, 8, 0, PlannerSettings()).key(Scene)
+    # The robot's discount spelt out is the default too; on a drone grid it is the discount rows
+    # recorded before it depended on the robot ran at, so their keys hold.
+    drone = Run("statue", "magician", 0, 8, 0, PlannerSettings(discount=0.7)).key(Scene)
+    assert drone == Run("statue", "magician", 0, 8, 0, PlannerSettings()).key(Scene) and "discount" not in drone
     assert run_key("statue", "abc", "magician", 0, 8, 0, {"horizon": 15}) != run_key("statue", "abc", "magician", 0, 8, 0, {"horizon": 10})
+
+
+def test_a_planar_run_is_keyed_with_its_discount_and_its_cylinder_body():
+    """Indoor rows recorded with the sphere body and a discount of 0.7 are not taken for runs of the
+    cylinder at the planar robot's 1.0."""
+    scene = load_scene("indoor_simple")
+    key = json.loads(Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings()).key(scene))[-1]
+    assert key["discount"] == 1.0 and key["body"] == "cylinder"
+    assert Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings(discount=1.0)).key(scene) == \
+        Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings()).key(scene)
+    legacy = json.loads(Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings(discount=0.7)).key(scene))[-1]
+    assert "discount" not in legacy
 
 
 @pytest.mark.parametrize("text", ["horizon", "depth=3", "horizon=ten", "proxy_density="])
@@ -359,18 +380,18 @@ def test_the_average_row_is_the_mean_of_scene_means_and_of_scene_stds():
 def test_the_metric_table_groups_outdoor_and_indoor_with_average_rows():
     table = report_tables.metric_table(HAND_MADE, "auc")
     lines = table.splitlines()
-    assert lines[0] == "| Scene | magician | random |"
-    assert "| a | 0.600 ± 0.100 | 0.100 ± 0.000 (n=1) |" in lines
-    assert "| **Average** (outdoor) | 0.450 ± 0.100 | 0.100 ± 0.000 (1/2 scenes) |" in lines
-    assert "| **Average** (indoor) | 0.300 ± 0.000 | – |" in lines
-    assert "| **Average** (all) | 0.400 ± 0.067 | 0.100 ± 0.000 (1/3 scenes) |" in lines
-    assert lines.index("| **Outdoor** |  |  |") < lines.index("| a | 0.600 ± 0.100 | 0.100 ± 0.000 (n=1) |")
+    assert lines[0] == "| Scene | random | magician |"
+    assert "| a | 0.100 ± 0.000 (n=1) | 0.600 ± 0.100 |" in lines
+    assert "| **Average** (outdoor) | 0.100 ± 0.000 (1/2 scenes) | 0.450 ± 0.100 |" in lines
+    assert "| **Average** (indoor) | – | 0.300 ± 0.000 |" in lines
+    assert "| **Average** (all) | 0.100 ± 0.000 (1/3 scenes) | 0.400 ± 0.067 |" in lines
+    assert lines.index("| **Outdoor** |  |  |") < lines.index("| a | 0.100 ± 0.000 (n=1) | 0.600 ± 0.100 |")
 
 
 def test_the_std_table_averages_the_per_scene_stds_of_final_coverage():
     table = report_tables.std_table(HAND_MADE)
-    assert "| a | 0.100 | 0.000 |" in table and "| b | 0.100 | – |" in table
-    assert "| **Average** | 0.067 | 0.000 |" in table
+    assert "| a | 0.000 | 0.100 |" in table and "| b | – | 0.100 |" in table
+    assert "| **Average** | 0.000 | 0.067 |" in table
 
 
 def test_sweep_tables_use_the_base_runs_at_the_base_value_on_the_swept_runs_only():
@@ -480,7 +501,7 @@ def test_the_tables_report_the_motion_metrics_of_old_rows():
                     "#### Rotation in place (fraction of steps)", "acceptance: no run over 30 %", "#### Escapes per run",
                     "#### Plan time per step (ms)"):
         assert heading in tables, heading
-    assert "| a | 2.0 ± 1.0 | 1.0 ± 0.0 (n=1) |" in tables  # path length: magician 3 m and 1 m, random 1 m
+    assert "| a | 1.0 ± 0.0 (n=1) | 2.0 ± 1.0 |" in tables  # path length: magician 3 m and 1 m, random 1 m
     distance_auc = tables[tables.index("#### Coverage-vs-distance AUC"):tables.index("#### Steps to 90 %")]
     assert "| a | – | – |" in distance_auc  # it needs the scene's longest move, unknown here
     assert "| magician | 2 | 8 | 20 | 20 | 20 | 1.0 |" in tables  # plan per step: 20 ms a plan, one plan a step

@@ -206,7 +206,9 @@ def test_planar_auto_spec_refuses_a_camera_height_outside_the_scene(room_mesh):
 
 def test_planar_auto_spec_refuses_a_camera_too_close_to_the_floor(room_mesh):
     with pytest.raises(ValueError, match="no free floor"):
-        auto_spec(room_mesh, "room", robot="planar", camera_height=0.1)
+        auto_spec(room_mesh, "room", robot="planar", camera_height=0.1, body="sphere")  # the sphere meets the floor
+    with pytest.raises(ValueError, match="body's bottom"):
+        auto_spec(room_mesh, "room", robot="planar", camera_height=0.03)  # below the cylinder's ground clearance
 
 
 # ---------------------------------------------------------------- planar robot

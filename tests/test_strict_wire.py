@@ -309,11 +309,14 @@ def test_the_schema_carries_limits_discriminator_tags_and_the_array_map():
     defs = create["$defs"]
     assert defs["SessionSpec"]["properties"]["action_space"]["discriminator"] == {
         "propertyName": "kind", "mapping": {"drone_grid": "#/$defs/DroneGridSpace", "planar": "#/$defs/PlanarSpace"}}
-    discount = defs["PlanParams"]["properties"]["discount"]
-    assert discount["exclusiveMinimum"] == 0 and discount["maximum"] == 1
+    discount = defs["PlanParams"]["properties"]["discount"]  # a number in (0, 1], or null: the robot's
+    number = next(branch for branch in discount["anyOf"] if branch.get("type") == "number")
+    assert number["exclusiveMinimum"] == 0 and number["maximum"] == 1
+    assert {"type": "null"} in discount["anyOf"]
     assert defs["DroneGridSpace"]["properties"]["nx"] == {"maximum": 1000, "minimum": 1, "title": "Nx", "type": "integer"}
     observe = procedure_schemas()["observe"]["request"]
-    assert observe["properties"]["depth"]["$ref"] == "#/$defs/EncodedArray"
+    for image_or_cloud in ("depth", "points"):  # exactly one of them, so each may be null
+        assert observe["properties"][image_or_cloud]["anyOf"] == [{"$ref": "#/$defs/EncodedArray"}, {"type": "null"}]
     assert observe["$defs"]["EncodedArray"]["required"] == ["dtype", "shape", "data"]
     pose = observe["properties"]["pose"]["anyOf"][0]["properties"]
     assert pose["dtype"] == {"type": "string", "const": "float64"} and pose["shape"]["const"] == [4, 4]

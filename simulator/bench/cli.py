@@ -82,6 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--plan-timeout", type=float, default=300.0, help="seconds one plan may take (default: %(default)s)")
     parser.add_argument("--cache-dir", default=None, help="ground-truth cache folder (default: ~/.cache/magician)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    from ..viz import viz_argument  # the live viewer (README "Live viewer"); rerun is optional
+
+    parser.add_argument("--viz", type=viz_argument, default=None, metavar="SPEC",
+                        help="show the first run in rerun: save:FILE.rrd or serve[:PORT] (web viewer on loopback; "
+                        "needs pip install 'magician[viz]')")
     return parser
 
 
@@ -175,7 +180,7 @@ def _main(args) -> int:
             parallel = args.parallel or 1
         with connection:
             outcome = run_bench(suite, runs, out_dir, connection, scenes, plan_timeout=args.plan_timeout,
-                                progress=not args.no_progress, parallel=parallel)
+                                progress=not args.no_progress, parallel=parallel, viz=args.viz)
         if outcome.interrupted:
             return 143 if outcome.interrupted == "SIGTERM" else 130
         print(f"[bench] {outcome.finished} runs finished, {outcome.failed} failed, {outcome.skipped} skipped "

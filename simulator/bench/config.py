@@ -6,8 +6,9 @@ from __future__ import annotations
 import dataclasses
 import json
 from dataclasses import dataclass, field
+from typing import Optional
 
-from magician.schemas import STRATEGY_NAMES, PlannerOptions, PlanParams
+from magician.schemas import ROBOT_DISCOUNT, STRATEGY_NAMES, PlannerOptions, PlanParams
 from magician.schemas.messages import PLANNING_SCALE
 
 COMPOUND_SCENES = ("compound_courtyard", "compound_arcade", "compound_village")
@@ -17,6 +18,10 @@ DRONE_INTERIOR_SCENES = ("hall", "church")
 OUTDOOR_SCENES = ("castle", "fortress", "cathedral", "bridge", "lattice_tower", "amphitheatre", "statue", *COMPOUND_SCENES)
 INDOOR_SCENES = ("indoor_simple", "indoor_normal", "indoor_hard", "indoor_insane", *DRONE_INTERIOR_SCENES)
 STRATEGIES = STRATEGY_NAMES
+SUITE_STRATEGIES = ("magician", "greedy", "frontier", "random")
+"""What a suite runs unless it says otherwise: the four strategies every recorded suite has run. The
+baselines added with issue 14 (``scone``, ``fisher``) run on request (``--strategies``), so the
+suites' cost and the runs they resume stay what they were."""
 RESULTS_FILE = "results.jsonl"
 
 
@@ -44,7 +49,7 @@ class PlannerSettings:
     planning_scale: float = PLANNING_SCALE
     proxy_density: float = PlannerOptions().proxy_density
     occupancy: str = PlannerOptions().occupancy
-    discount: float = _PLAN.discount
+    discount: Optional[float] = None  # None: the robot's (ROBOT_DISCOUNT), resolved per scene by on_robot
 
     def __post_init__(self) -> None:
         # Validated once, here, with the wire contract's own limits.
@@ -68,10 +73,19 @@ class PlannerSettings:
             "planning_scale": float(self.planning_scale), "proxy_density": float(self.proxy_density),
             # Added later: spelt out only when not the default, so that the keys of runs recorded
             # before these settings existed stay the keys of the same runs (the bench resumes them).
-        } | canonical_settings({"occupancy": self.occupancy, "discount": float(self.discount)})
+        } | canonical_settings({"occupancy": self.occupancy,
+                                **({} if self.discount is None else {"discount": float(self.discount)})})
+
+    def on_robot(self, kind: str) -> "PlannerSettings":
+        """These settings for a robot of action-space ``kind``: the discount resolved to the robot's
+        default where none was given (what the planner would pick), so a run's key says what ran."""
+        return self if self.discount is not None else self.replace(discount=ROBOT_DISCOUNT.get(kind, LEGACY_DISCOUNT))
 
 
-LATE_SETTINGS = {"occupancy": PlannerOptions().occupancy, "discount": _PLAN.discount}
+LEGACY_DISCOUNT = 0.7
+"""The discount every run had before it depended on the robot (issue 12): rows recorded then do not
+spell it out."""
+LATE_SETTINGS = {"occupancy": PlannerOptions().occupancy, "discount": LEGACY_DISCOUNT}
 """Settings added after runs were first recorded, with the value such rows ran at: a settings dict
 spells them out only when they differ from it (see ``PlannerSettings.as_dict``)."""
 
@@ -101,13 +115,13 @@ SWEEPS = {
     p.name: p
     for p in (
         SweepParameter("horizon", int, ("magician",), "look-ahead N_d (supplementary Table 8: 10,15,20,25,30,50)"),
-        SweepParameter("proxy_density", float, ("magician", "greedy"),
+        SweepParameter("proxy_density", float, ("magician", "greedy", "scone", "fisher"),
                        "proxy points relative to the planner's default (Table 9: 0.5,1,2,4)"),
         SweepParameter("beam_width", int, ("magician",), "beam width N_b (paper Fig. 7: 1..10)"),
-        SweepParameter("planning_scale", float, ("magician", "greedy"),
+        SweepParameter("planning_scale", float, ("magician", "greedy", "fisher"),
                        "planning render resolution relative to the sensor's (default 0.125)"),
         SweepParameter("execute_steps", int, ("magician",), "moves executed per plan N_f (paper Fig. 8)"),
-        SweepParameter("occupancy", str, ("magician", "greedy", "frontier"),
+        SweepParameter("occupancy", str, ("magician", "greedy", "frontier", "scone", "fisher"),
                        "occupancy model: geometric, shell_fill, learned (issue 11)"),
         SweepParameter("discount", float, ("magician",), "discount gamma of the accumulated gain (0.7, 0.85, 1.0)"),
     )
@@ -123,7 +137,7 @@ class Suite:
     name: str
     description: str
     scenes: tuple[str, ...]
-    strategies: tuple[str, ...] = STRATEGIES
+    strategies: tuple[str, ...] = SUITE_STRATEGIES
     starts: int = 5
     steps: int = 100
     planner: PlannerSettings = field(default_factory=PlannerSettings)
@@ -182,9 +196,19 @@ class Run:
     settings: PlannerSettings
     sweep: tuple[tuple[str, float], ...] = ()
 
+    def settings_on(self, scene) -> PlannerSettings:
+        """The settings this run has on ``scene``: the robot's discount where none was given."""
+        return self.settings.on_robot(scene.spec.action_space().kind)
+
     def key(self, scene) -> str:
-        """The key of this run on ``scene`` (its loaded :class:`~magician.simulator.scenes.mesh.Scene`)."""
-        return run_key(scene.name, scene.hash, self.strategy, self.start, self.steps, self.seed, self.settings.as_dict())
+        """The key of this run on ``scene`` (its loaded :class:`~magician.simulator.scenes.mesh.Scene`).
+
+        A planar robot with the cylinder body (issue 12) adds ``"body"``: runs recorded with the
+        sphere body keep their keys and are not taken for runs of the cylinder."""
+        settings = self.settings_on(scene).as_dict()
+        if scene.spec.robot == "planar" and scene.spec.planar.body != "sphere":
+            settings["body"] = scene.spec.planar.body
+        return run_key(scene.name, scene.hash, self.strategy, self.start, self.steps, self.seed, settings)
 
     def label(self) -> str:
         swept = "".join(f" {name}={value:g}" if isinstance(value, (int, float)) else f" {name}={value}"

@@ -31,8 +31,9 @@ def _pyplot():
 
 
 def _strategy_colours(strategies: Sequence[str]) -> dict[str, str]:
-    fixed = {"magician": "tab:red", "greedy": "tab:blue", "frontier": "tab:green", "random": "tab:gray"}
-    spare = iter(["tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
+    fixed = {"magician": "tab:red", "greedy": "tab:blue", "frontier": "tab:green", "random": "tab:gray",
+             "scone": "tab:cyan", "fisher": "tab:purple"}
+    spare = iter(["tab:orange", "tab:brown", "tab:pink", "tab:olive"])
     return {s: fixed.get(s) or next(spare, "k") for s in strategies}
 
 
@@ -139,7 +140,9 @@ def trajectory_row(rows: Sequence[dict], scene: str) -> Optional[dict]:
         return None
     first = min(r["start"] for r in mine)
     mine = [r for r in mine if r["start"] == first]
-    return min(mine, key=lambda r: STRATEGY_ORDER.index(r["strategy"]) if r["strategy"] in STRATEGY_ORDER else 99)
+    # magician first, then table order (STRATEGY_ORDER no longer starts with magician: issue 14).
+    return min(mine, key=lambda r: (r["strategy"] != "magician",
+                                    STRATEGY_ORDER.index(r["strategy"]) if r["strategy"] in STRATEGY_ORDER else 99))
 
 
 def cutaway_height(scene) -> Optional[float]:

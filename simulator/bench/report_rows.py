@@ -12,13 +12,14 @@ from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from magician.schemas import STRATEGY_NAMES
+from magician.schemas import ROBOT_DISCOUNT, STRATEGY_NAMES
 
 from ..metrics import episode_metrics
-from .config import canonical_settings
+from .config import canonical_settings, setting_of
 
 STRATEGY_ORDER = STRATEGY_NAMES
-"""Column order of the tables (the DESIGN §7 strategies; other names follow alphabetically)."""
+"""Column order of the tables (the DESIGN §7 strategies in the order of the supplementary Tables 6-7:
+random, scone, greedy, fisher, frontier, magician; other names follow alphabetically)."""
 
 KINDS = ("outdoor", "indoor")
 
@@ -89,10 +90,19 @@ def with_episode_metrics(rows: Iterable[dict],
     return out
 
 
+ROBOT_KINDS = {"drone": "drone_grid", "planar": "planar"}
+"""A row's ``robot`` (the scene spec's) -> its action space's kind, which picks its default discount."""
+
+
 def configuration_of(row: dict) -> str:
-    """What makes rows comparable in one main table: steps, seed and planner settings."""
-    return json.dumps({"steps": row["steps"], "seed": row["seed"], "settings": canonical_settings(row["settings"])},
-                      sort_keys=True)
+    """What makes rows comparable in one main table: steps, seed and planner settings. A discount
+    that is the row's robot's default counts as "the robot's": a suite of drones and planar robots
+    at their defaults is one configuration."""
+    settings = dict(canonical_settings(row["settings"]))
+    robot_default = ROBOT_DISCOUNT.get(ROBOT_KINDS.get(row.get("robot", "drone"), "drone_grid"))
+    if setting_of(row["settings"], "discount") == robot_default:
+        settings["discount"] = "robot"
+    return json.dumps({"steps": row["steps"], "seed": row["seed"], "settings": settings}, sort_keys=True)
 
 
 def main_groups(rows: Iterable[dict]) -> list[list[dict]]:

@@ -159,13 +159,16 @@ def base_row(run: Run, scene, suite: Suite) -> dict:
     return {
         "key": run.key(scene), "suite": suite.name, "scene": scene.name, "scene_source": run.scene, "scene_hash": scene.hash,
         "kind": scene_kind(scene), "robot": scene.spec.robot, "strategy": run.strategy, "start": run.start,
-        "steps": run.steps, "seed": run.seed, "settings": run.settings.as_dict(),
-        "base_settings": suite.planner.as_dict(), "sweep": {name: value for name, value in run.sweep},
+        "steps": run.steps, "seed": run.seed, "settings": run.settings_on(scene).as_dict(),
+        "base_settings": suite.planner.on_robot(scene.spec.action_space().kind).as_dict(),
+        "sweep": {name: value for name, value in run.sweep},
     }
 
 
-def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: PlannerConnection, plan_timeout: float) -> dict:
-    """Run one episode and return its row; a planner error becomes a row with ``error`` set."""
+def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: PlannerConnection, plan_timeout: float,
+                viz=None) -> dict:
+    """Run one episode and return its row; a planner error becomes a row with ``error`` set. With
+    ``viz`` (a :class:`~magician.simulator.viz.VizSpec`) the episode is shown in the live viewer."""
     from magician.client import PlannerError
 
     from ..episode import EpisodeConfig, run_episode
@@ -175,7 +178,7 @@ def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: Planner
     row = base_row(run, scene, suite)
     gt = scenes.ground_truth(run.scene)
     views = scenes.novel_views(run.scene)
-    s = run.settings
+    s = run.settings_on(scene)
     config = EpisodeConfig(steps=run.steps, start=run.start, strategy=run.strategy, seed=run.seed, horizon=s.horizon,
                            beam_width=s.beam_width, execute_steps=s.execute_steps, planning_scale=s.planning_scale,
                            proxy_density=s.proxy_density, occupancy=s.occupancy, discount=s.discount,
@@ -183,7 +186,13 @@ def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: Planner
     t0 = time.perf_counter()
     try:
         client = connection.client()
-        result = run_episode(client, scene, gt, config, progress=False, novel_views=views)
+        observers = []
+        if viz is not None:  # magician-bench --viz: the first run in the live viewer
+            from ..viz import open_episode_viz
+
+            config = dataclasses.replace(config, return_beams=True)
+            observers.append(open_episode_viz(viz, scene, f"bench {run.key(scene)}"))
+        result = run_episode(client, scene, gt, config, progress=False, novel_views=views, observers=observers)
     except PlannerError as exc:
         return {**row, "error": f"{type(exc).__name__}: {exc}", "end_to_end_s": time.perf_counter() - t0, "finished_at": _now()}
     health = connection.health
@@ -265,18 +274,19 @@ class BenchOutcome:
 
 
 def _executed(pending: Sequence[Run], suite: Suite, scenes: BenchScenes, connection, plan_timeout: float,
-              parallel: int) -> Iterator[tuple[Run, dict]]:
+              parallel: int, viz=None) -> Iterator[tuple[Run, dict]]:
     """``(run, row)`` of every pending run, in the order they finish: one after the other, or
     ``parallel`` at once (each episode is a simulator of its own talking to the planner pool)."""
     if parallel <= 1:
         for run in pending:
-            yield run, execute_run(run, suite, scenes, connection, plan_timeout)
+            yield run, execute_run(run, suite, scenes, connection, plan_timeout, viz if run is pending[0] else None)
         return
     for name in dict.fromkeys(run.scene for run in pending):  # the scene caches fill here, not in the threads
         scenes.ground_truth(name)
         scenes.novel_views(name)
     with ThreadPoolExecutor(parallel, thread_name_prefix="bench-run") as pool:
-        futures = {pool.submit(execute_run, run, suite, scenes, connection, plan_timeout): run for run in pending}
+        futures = {pool.submit(execute_run, run, suite, scenes, connection, plan_timeout,
+                               viz if run is pending[0] else None): run for run in pending}
         try:
             for future in as_completed(futures):
                 yield futures[future], future.result()
@@ -286,9 +296,10 @@ def _executed(pending: Sequence[Run], suite: Suite, scenes: BenchScenes, connect
 
 
 def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: PlannerConnection, scenes: BenchScenes,
-              plan_timeout: float = 300.0, progress: bool = True, log=print, parallel: int = 1) -> BenchOutcome:
+              plan_timeout: float = 300.0, progress: bool = True, log=print, parallel: int = 1,
+              viz=None) -> BenchOutcome:
     """Run every ``run`` not yet in ``out_dir/results.jsonl`` and rewrite the report after each;
-    ``parallel`` runs at once (with a planner pool).
+    ``parallel`` runs at once (with a planner pool); ``viz`` shows the first of them in the live viewer.
 
     Ctrl-C stops after writing what finished (the caller's ``connection`` stops the daemon)."""
     from tqdm import tqdm
@@ -333,7 +344,7 @@ def run_bench(suite: Suite, runs: Sequence[Run], out_dir: Path, connection: Plan
     bar = tqdm(total=len(runs), initial=skipped, disable=not progress, unit="run", dynamic_ncols=True)
     try:
         left = list(pending)
-        for run, row in _executed(pending, suite, scenes, connection, plan_timeout, parallel):
+        for run, row in _executed(pending, suite, scenes, connection, plan_timeout, parallel, viz):
             bar.set_description(run.label())
             left.remove(run)
             store.append(row)

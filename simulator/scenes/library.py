@@ -191,4 +191,7 @@ def load_scene(name_or_path: str, up_axis: str = "z", seed: int = 0, spec_path: 
                            seed=seed, sensor_range=mesh.metadata.get("sensor_range"))
     else:
         spec = auto_spec(mesh, name, seed=seed)
+    if spec.robot == "planar" and spec.planar.floor_z is None:
+        # A spec file written without the floor: the cylinder body stands on the mesh's floor.
+        spec = spec.model_copy(update={"planar": spec.planar.with_floor(mesh)})
     return Scene(name=name, mesh=mesh, spec=spec, hash=mesh_hash(mesh))

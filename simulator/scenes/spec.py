@@ -29,6 +29,7 @@ from magician.schemas import DEFAULT_SENSOR_INTRINSICS, Box, DroneGridSpace, Pla
 from magician.schemas.action_space import GridIndex, PlanarState
 
 from ..robot import PlanarRobot, Robot
+from ..robot_body import GROUND_CLEARANCE
 from ..sensor import DepthSensor, RayCaster
 
 N_STARTS = 5
@@ -75,8 +76,11 @@ class PlanarStart(BaseModel):
 class PlanarRobotSpec(BaseModel):
     """A wheeled robot: camera at a fixed height and pitch, forward / turn-left / turn-right moves.
 
-    The robot's body for collisions is a sphere of ``robot_radius`` around the camera centre
-    (see :class:`~magician.simulator.robot.PlanarRobot`).
+    The robot's body for collisions is a vertical cylinder of ``robot_radius`` from
+    :data:`~magician.simulator.robot_body.GROUND_CLEARANCE` above ``floor_z`` to ``robot_radius``
+    above the camera, or with ``body: "sphere"`` a sphere of ``robot_radius`` around the camera
+    centre (see :class:`~magician.simulator.robot.PlanarRobot`). The planner is told the cylinder's
+    bottom (``PlanarSpace.body_bottom``) and tests its moves against the same column.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -86,7 +90,12 @@ class PlanarRobotSpec(BaseModel):
     pitch_deg: float = Field(default=PLANAR_PITCH_DEG, gt=-90.0, lt=90.0, description="camera elevation, degrees (+ looks up)")
     step: float = Field(default=PLANAR_STEP, gt=0.0, description="forward move, metres")
     turn_deg: float = Field(default=PLANAR_TURN_DEG, gt=0.0, le=180.0, description="turn angle, degrees")
-    robot_radius: float = Field(default=PLANAR_ROBOT_RADIUS, gt=0.0, description="metres the camera centre keeps from any surface")
+    robot_radius: float = Field(default=PLANAR_ROBOT_RADIUS, gt=0.0, description="metres the body keeps from any surface")
+    body: Literal["cylinder", "sphere"] = Field(
+        default="cylinder", description="collision body: a column from the floor to the camera, or a sphere round the camera")
+    floor_z: Optional[float] = Field(
+        default=None, allow_inf_nan=False,
+        description="z of the floor the robot drives on, metres; default: found from the mesh when the scene is loaded")
     starts: list[PlanarStart] = Field(min_length=1)
 
     @model_validator(mode="after")
@@ -98,9 +107,27 @@ class PlanarRobotSpec(BaseModel):
                                  f"x {self.area.min[0]}..{self.area.max[0]}, y {self.area.min[1]}..{self.area.max[1]}")
         return self
 
+    @property
+    def body_bottom(self) -> Optional[float]:
+        """z of the cylinder body's bottom; ``None`` for a sphere body (or while ``floor_z`` is unknown)."""
+        if self.body != "cylinder" or self.floor_z is None:
+            return None
+        return round(float(self.floor_z) + GROUND_CLEARANCE, 6)
+
     def action_space(self) -> PlanarSpace:
         return PlanarSpace(area=self.area, camera_height=self.camera_height, pitch_deg=self.pitch_deg,
-                           step=self.step, turn_deg=self.turn_deg)
+                           step=self.step, turn_deg=self.turn_deg, body_bottom=self.body_bottom)
+
+    def with_floor(self, mesh: trimesh.Trimesh) -> "PlanarRobotSpec":
+        """This spec with ``floor_z`` found from ``mesh`` (:func:`floor_height`) where it was not given."""
+        if self.floor_z is not None:
+            return self
+        return self.model_copy(update={"floor_z": floor_height(mesh)})
+
+    def make_robot(self, mesh: trimesh.Trimesh, caster: Optional[RayCaster] = None) -> PlanarRobot:
+        spec = self.with_floor(mesh)
+        return PlanarRobot(mesh, radius=self.robot_radius, caster=caster, body=self.body,
+                           bottom=spec.body_bottom, camera_height=self.camera_height)
 
     def n_yaws(self) -> int:
         """Headings per position in the ground-truth pose set (see :func:`heading_count`)."""
@@ -199,7 +226,7 @@ class SceneSpec(BaseModel):
     def make_robot(self, mesh: trimesh.Trimesh, caster: Optional[RayCaster] = None) -> Robot:
         """The safety layer for this spec's robot on the true ``mesh``."""
         if self.robot == "planar":
-            return PlanarRobot(mesh, radius=self.planar.robot_radius, caster=caster)
+            return self.planar.make_robot(mesh, caster)
         return Robot(mesh, clearance=self.robot_clearance, caster=caster)
 
     def save(self, path: str | Path) -> None:
@@ -283,6 +310,7 @@ def auto_spec(
     step: float = PLANAR_STEP,
     turn_deg: float = PLANAR_TURN_DEG,
     pitch_deg: float = PLANAR_PITCH_DEG,
+    body: str = "cylinder",
 ) -> SceneSpec:
     """A spec derived from the mesh, with five start poses sampled from ``seed``.
 
@@ -298,7 +326,7 @@ def auto_spec(
     """
     if robot == "planar":
         return planar_spec(mesh, name, seed=seed, camera_height=camera_height, robot_radius=robot_radius,
-                           step=step, turn_deg=turn_deg, pitch_deg=pitch_deg)
+                           step=step, turn_deg=turn_deg, pitch_deg=pitch_deg, body=body)
     if robot != "drone":
         raise ValueError(f"robot must be 'drone' or 'planar', got {robot!r}")
     bounds = _scene_bounds(mesh)
@@ -424,7 +452,7 @@ def free_floor(robot: PlanarRobot, area: Box, z: float, spacing: float) -> tuple
         # Every point of an edge is within half its length of an end point: ends that far clear of
         # the radius make the edge free without the exact segment test.
         half = 0.5 * np.linalg.norm(b - a, axis=1).max()
-        clear = robot.distances(kept, reach=robot.radius + half) >= robot.radius + half
+        clear = robot.clear_of(kept, half)
         ok = clear[edges[:, 0]] & clear[edges[:, 1]]
         ok[~ok] = robot.segments_are_free(a[~ok], b[~ok])
         edges = edges[ok]
@@ -443,15 +471,17 @@ def planar_spec(
     step: float = PLANAR_STEP,
     turn_deg: float = PLANAR_TURN_DEG,
     pitch_deg: float = PLANAR_PITCH_DEG,
+    body: str = "cylinder",
 ) -> SceneSpec:
     """A planar-robot spec for an indoor mesh.
 
     - ``bounds``: as for the drone, rounded outwards to millimetres (the file stays readable).
-    - ``camera_height`` (world z, metres): default :func:`floor_height` + 1.2 m.
+    - ``camera_height`` (world z, metres): default :func:`floor_height` + 1.2 m; ``floor_z`` is that
+      floor, under the ``body`` (``"cylinder"`` or ``"sphere"``, see :class:`PlanarRobotSpec`).
     - Free floor: the grid of :func:`free_floor` over the bounds at the camera height, spacing
       ``step / 2``; its largest connected region is where the robot lives.
     - ``area`` = that region's bounding box (plus half a grid cell, within the bounds); its z
-      range is the robot's sphere, camera height +- radius (the planner ignores it).
+      range is camera height +- radius (the planner ignores it).
     - Five starts (``N_STARTS``) drawn from ``seed`` among that region's nodes, headings on the
       ``360 / turn_deg`` lattice the ground truth uses, preferring views that see at least 10 %
       of the scene; distinct positions (rounded to millimetres), each ``robot_radius`` clear of
@@ -460,15 +490,20 @@ def planar_spec(
     """
     padded = _scene_bounds(mesh)
     bounds = Box(min=tuple(np.floor(np.asarray(padded.min) * 1e3) / 1e3), max=tuple(np.ceil(np.asarray(padded.max) * 1e3) / 1e3))
+    floor = round(floor_height(mesh), 6)
     if camera_height is None:
-        camera_height = floor_height(mesh) + DEFAULT_CAMERA_HEIGHT_ABOVE_FLOOR
+        camera_height = floor + DEFAULT_CAMERA_HEIGHT_ABOVE_FLOOR
     camera_height = float(camera_height)
     if not bounds.min[2] < camera_height < bounds.max[2]:
         raise ValueError(f"camera_height {camera_height} m is outside the scene's z range "
                          f"{bounds.min[2]:.2f}..{bounds.max[2]:.2f} m")
+    if body == "cylinder" and not camera_height > floor + GROUND_CLEARANCE:
+        raise ValueError(f"camera_height {camera_height} m is not above the cylinder body's bottom "
+                         f"({floor + GROUND_CLEARANCE:g} m: the floor at {floor:g} m + {GROUND_CLEARANCE:g} m)")
     spacing = step / 2.0
     caster = RayCaster(mesh)
-    robot = PlanarRobot(mesh, radius=robot_radius, caster=caster)
+    robot = PlanarRobot(mesh, radius=robot_radius, caster=caster, body=body, bottom=floor + GROUND_CLEARANCE,
+                        camera_height=camera_height)
     nodes, labels = free_floor(robot, bounds, camera_height, spacing)
     if len(nodes) == 0:
         raise ValueError(f"no free floor at camera height {camera_height} m: every grid place is within "
@@ -488,7 +523,7 @@ def planar_spec(
 
     rng = np.random.default_rng(seed)
     settings = dict(area=area, camera_height=camera_height, pitch_deg=pitch_deg, step=step, turn_deg=turn_deg,
-                    robot_radius=robot_radius)
+                    robot_radius=robot_radius, body=body, floor_z=floor)
     n_yaws = heading_count(turn_deg)
     order = rng.permutation(len(region))
     yaws = 360.0 * rng.integers(n_yaws, size=len(order)) / n_yaws
