@@ -58,7 +58,8 @@ from torch import Tensor
 from magician.schemas import Beam, Intrinsics, PlanParams, PlanStats, PlanStatus, RobotSpace
 
 from .collision import CollisionChecker
-from .frontier import MAX_BFS_STATES, MIN_FRONTIER_FRACTION, count_in_view, frontier_points, frontier_reach
+from .frontier import (MAX_BFS_STATES, MIN_FRONTIER_FRACTION, count_in_view, expand_layer, frontier_points, frontier_reach,
+                       path_to)
 from .gaussians import ImaginedGaussians, build_gaussians
 from .pipeline import collision_checker
 from .plan_reply import plan_outcome, visited_keys
@@ -340,25 +341,8 @@ def frontier_targets(space: RobotSpace, root: Any, frontier: np.ndarray, checker
     good: list[Hashable] = []
     some: list[Hashable] = []
     while layer and len(parents) < MAX_BFS_STATES and len(good) < limit:
-        children = []
-        for state in layer:
-            key = space.state_key(state)
-            for action, nxt in space.neighbours(state):
-                k = space.state_key(nxt)
-                if k not in parents:
-                    children.append((k, nxt, action, key, (space.position_key(state), space.position_key(nxt))))
-        unknown = list(dict.fromkeys(c[4] for c in children if c[4] not in free_cache))
-        if unknown:
-            starts = np.stack([space.camera_centre(e[0]) for e in unknown]).reshape(-1, 3)
-            ends = np.stack([space.camera_centre(e[1]) for e in unknown]).reshape(-1, 3)
-            free_cache.update(zip(unknown, checker.segments_free(starts, ends).tolist()))
-        layer, keys = [], []
-        for k, nxt, action, parent, edge in children:
-            if free_cache[edge] and k not in parents:  # the first free way in, in BFS order
-                parents[k] = (parent, action, nxt)
-                layer.append(nxt)
-                keys.append(k)
-                moved |= edge[0] != edge[1]
+        layer, keys, translated = expand_layer(space, layer, parents, free_cache, checker)
+        moved |= translated
         fresh = [i for i, k in enumerate(keys) if k not in visited]
         if not fresh:
             continue
@@ -372,17 +356,7 @@ def frontier_targets(space: RobotSpace, root: Any, frontier: np.ndarray, checker
     if not chosen:
         status = "explored" if moved or space.can_rotate else "no_free_move"
         return FrontierTargets(status, [], len(frontier), len(parents))
-    return FrontierTargets("ok", [_path(parents, key) for key in chosen], len(frontier), len(parents))
-
-
-def _path(parents: dict, key: Hashable) -> tuple[list, list[str]]:
-    """(states, actions) from the BFS root to ``key``."""
-    states, actions = [], []
-    while parents[key] is not None:
-        key, action, state = parents[key]
-        states.append(state)
-        actions.append(action)
-    return states[::-1], actions[::-1]
+    return FrontierTargets("ok", [path_to(parents, key) for key in chosen], len(frontier), len(parents))
 
 
 # ---------------------------------------------------------------- the strategy

@@ -87,6 +87,45 @@ class _Sweep:
     budget_spent: bool  # stopped at MAX_BFS_STATES with states still unexplored
 
 
+def expand_layer(space: RobotSpace, layer: list, parents: dict, free_cache: dict,
+                 checker: CollisionChecker) -> tuple[list, list[Hashable], bool]:
+    """One depth of a breadth-first search over the moves ``checker`` lets through (every move one
+    step, rotations included): the states first reached from ``layer``, their keys, and whether any
+    of those moves translates. Each new state is recorded in ``parents`` (key -> (parent key, action,
+    state)), the first free way in, in BFS order; ``free_cache`` keeps the collision test of each
+    (from, to) position pair, which many states share."""
+    children: list[tuple[Hashable, Any, str, Hashable, tuple]] = []
+    for state in layer:
+        key = space.state_key(state)
+        for action, nxt in space.neighbours(state):
+            k = space.state_key(nxt)
+            if k not in parents:
+                children.append((k, nxt, action, key, (space.position_key(state), space.position_key(nxt))))
+    unknown = list(dict.fromkeys(c[4] for c in children if c[4] not in free_cache))
+    if unknown:
+        a = np.stack([space.camera_centre(e[0]) for e in unknown]).reshape(-1, 3)
+        b = np.stack([space.camera_centre(e[1]) for e in unknown]).reshape(-1, 3)
+        free_cache.update(zip(unknown, checker.segments_free(a, b).tolist()))
+    reached, keys, moved = [], [], False
+    for k, nxt, action, parent, edge in children:
+        if free_cache[edge] and k not in parents:
+            parents[k] = (parent, action, nxt)
+            reached.append(nxt)
+            keys.append(k)
+            moved |= edge[0] != edge[1]
+    return reached, keys, moved
+
+
+def path_to(parents: dict, key: Hashable) -> tuple[list, list[str]]:
+    """(states, actions) from the BFS root to ``key``, through ``parents`` (see :func:`expand_layer`)."""
+    states, actions = [], []
+    while parents[key] is not None:
+        key, action, state = parents[key]
+        states.append(state)
+        actions.append(action)
+    return states[::-1], actions[::-1]
+
+
 def _bfs_plan(space: RobotSpace, root: Any, frontier: np.ndarray, checker: CollisionChecker, intrinsics: Intrinsics,
               reach: float, visited: set, min_count: int,
               avoid_positions: frozenset = frozenset()) -> _Sweep:
@@ -102,25 +141,8 @@ def _bfs_plan(space: RobotSpace, root: Any, frontier: np.ndarray, checker: Colli
     moved = False
     best: tuple[int, Hashable] = (0, root_key)  # most frontier points seen by a fresh state so far
     while layer and len(parents) < MAX_BFS_STATES:
-        children: list[tuple[Hashable, Any, str, Hashable, tuple]] = []
-        for state in layer:
-            key = space.state_key(state)
-            for action, nxt in space.neighbours(state):
-                k = space.state_key(nxt)
-                if k not in parents:
-                    children.append((k, nxt, action, key, (space.position_key(state), space.position_key(nxt))))
-        unknown = [c[4] for c in children if c[4] not in free_cache]
-        if unknown:
-            a = np.stack([space.camera_centre(c[0]) for c in unknown]).reshape(-1, 3)
-            b = np.stack([space.camera_centre(c[1]) for c in unknown]).reshape(-1, 3)
-            free_cache.update(zip(unknown, checker.segments_free(a, b).tolist()))
-        layer, keys = [], []
-        for k, nxt, action, parent, edge in children:
-            if free_cache[edge] and k not in parents:  # the first free way in, in BFS order
-                parents[k] = (parent, action, nxt)
-                layer.append(nxt)
-                keys.append(k)
-                moved |= edge[0] != edge[1]
+        layer, keys, translated = expand_layer(space, layer, parents, free_cache, checker)
+        moved |= translated
         if not layer:
             break
         fresh = np.array([k not in visited and space.position_key(s) not in avoid_positions for k, s in zip(keys, layer)])
@@ -130,26 +152,15 @@ def _bfs_plan(space: RobotSpace, root: Any, frontier: np.ndarray, checker: Colli
         counts[fresh] = count_in_view(frontier, np.stack([space.pose(s) for s, f in zip(layer, fresh) if f]),
                                       intrinsics, reach)
         if counts.max() >= min_count:
-            return _Sweep(_path(parents, keys[int(np.argmax(counts))]), len(parents), False)
+            return _Sweep(path_to(parents, keys[int(np.argmax(counts))]), len(parents), False)
         if counts.max() > best[0]:
             best = (int(counts.max()), keys[int(np.argmax(counts))])
     budget_spent = bool(layer) and len(parents) >= MAX_BFS_STATES
     if best[0] > 0:
         # No pose sees min_count any more (late in an episode the frontier is scattered in small
         # pieces): the nearest of those that see the most of it, rather than stopping early.
-        return _Sweep(_path(parents, best[1]), len(parents), budget_spent)
+        return _Sweep(path_to(parents, best[1]), len(parents), budget_spent)
     return _Sweep(None if moved or space.can_rotate else (), len(parents), budget_spent)
-
-
-def _path(parents: dict, key: Hashable) -> tuple[list, list[str]]:
-    """(states, actions) from the BFS root to ``key``."""
-    states, actions = [], []
-    while parents[key] is not None:
-        parent, action, state = parents[key]
-        states.append(state)
-        actions.append(action)
-        key = parent
-    return states[::-1], actions[::-1]
 
 
 @dataclass(frozen=True)
