@@ -380,7 +380,7 @@ def plan_fisher(view: SessionView, params: PlanParams, return_beams: bool = Fals
                                checker, camera, frontier_reach(space, spec.sensor_range),
                                visited_keys(space, view.camera_poses))
     t2 = time.perf_counter()
-    goals = np.stack([space.pose(states[-1]) for states, _ in targets.paths]).reshape(-1, 4, 4)
+    goals = np.array([space.pose(states[-1]) for states, _ in targets.paths]).reshape(-1, 4, 4)  # none: explored
     history = history_poses(view.camera_poses)
     settings = replace(PLANNING_RENDER, max_range=spec.sensor_range)
     scores, _ = fisher_scores(gaussians, history, goals, camera, settings,
@@ -397,8 +397,10 @@ def plan_fisher(view: SessionView, params: PlanParams, return_beams: bool = Fals
         elif status is PlanStatus.EXPLORED:
             reason = (f"explored: {targets.n_frontier} frontier points remain, but no pose the robot can reach (of "
                       f"{targets.n_searched:,} searched) and has not been at sees one")
+        elif exits.n_moves:
+            reason = exits.blocked_reason(view.collision_radius, rotations=False)
         else:
-            reason = "every translation from here passes too close to a mapped obstacle"
+            reason = "the action space offers no move from here"
         return plan_outcome(view, params, [], [], [], stats, status=status, reason=reason)
     best = int(np.argmax(scores))  # the first of equal scores: the nearest
     states, actions = targets.paths[best]

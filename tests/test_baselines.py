@@ -13,7 +13,7 @@ import torch
 import trimesh
 
 from magician.client import Unimplemented
-from magician.schemas import (STRATEGY_NAMES, Box, Intrinsics, ObserveRequest, PlannerOptions, PlanParams, PlanStatus,
+from magician.schemas import (STRATEGY_NAMES, Box, DroneGridSpace, Intrinsics, ObserveRequest, PlannerOptions, PlanParams, PlanStatus,
                               SessionSpec, pose_from_angles)
 from magician.service.fisher import information_priors, view_information, fisher_scores
 from magician.service.gaussians import ImaginedGaussians
@@ -253,3 +253,20 @@ def test_an_unknown_strategy_is_still_rejected_with_the_list_of_known_ones(clien
     with pytest.raises(Unimplemented, match="unknown strategy 'fisherrf'") as caught:
         client.create_session(session_spec(world, "fisherrf"))
     assert "fisher" in str(caught.value) and "scone" in str(caught.value)
+
+
+def test_fisher_without_a_reachable_target_says_so_instead_of_failing():
+    """A robot with nowhere to go (a one-pose action space): the frontier search finds no target, and
+    the plan says no_free_move with the reason (it was an internal error on the default suite's
+    cathedral, where no target was left)."""
+    mesh = trimesh.creation.box(extents=(4, 4, 4)).apply_translation((8, 0, 2))
+    space = DroneGridSpace(camera_box=Box(min=(-0.5, -0.5, 1.5), max=(0.5, 0.5, 2.5)), nx=1, ny=1, nz=1,
+                           n_elevation=1, n_azimuth=1)
+    spec = SessionSpec(bounds=Box(min=(-10, -10, 0), max=(12, 10, 6)), action_space=space, sensor_intrinsics=PLANNING,
+                       sensor_range=30.0, strategy="fisher", planner=PlannerOptions(proxy_density=0.1))
+    state = SessionState("nowhere", spec, torch.device("cpu"), STRATEGIES["fisher"])
+    pose = space.pose(space.snap(space.pose((0, 0, 0, 0, 0))))
+    state.integrate(ObserveRequest(seq=0, depth=DepthSensor(mesh, PLANNING, max_range=30.0).render(pose), pose=pose))
+    plan = state.plan(spec.params)
+    assert plan.status is PlanStatus.NO_FREE_MOVE and not plan.actions
+    assert "offers no move" in plan.reason
