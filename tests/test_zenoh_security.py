@@ -528,6 +528,9 @@ def test_client_takes_only_the_planners_replies_and_warns_at_most_once_per_stran
             with caplog.at_level(logging.WARNING, logger="magician.client"):
                 for _ in range(5):
                     assert client.health().planner == daemon.planner
+            # The call returns at the planner's reply; the stray one may still be answering the last
+            # query (on a loaded machine it had recorded 4 of 5 when the block closed its session).
+            assert eventually(lambda: len(rogue.queries) == 5)
     assert len(rogue.queries) == 5
     assert len([r for r in caplog.records if rogue.zid in r.getMessage()]) <= 1
 
