@@ -25,7 +25,7 @@ DEFAULTS = {"occupancy": "geometric", "discount": 0.7}
 
 
 def row_value(row: dict, key: str):
-    if key in ("strategy", "scene", "kind", "robot", "start", "seed"):
+    if key in ("strategy", "scene", "kind", "robot", "start", "seed", "source"):
         return row.get(key)
     settings = row.get("settings") or {}
     return settings.get(key, DEFAULTS.get(key))
@@ -81,14 +81,19 @@ def summary(differences: np.ndarray, seed: int = 0, resamples: int = 10_000) -> 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("results", nargs="+", type=Path, help="results.jsonl files of magician-bench")
-    parser.add_argument("--a", default="strategy=magician", help="side A (default: %(default)s)")
+    parser.add_argument("--a", default="strategy=magician",
+                        help="side A: key=value[,key=value...] over strategy, scene, kind, robot, start, seed, source "
+                        "(the results folder's name) or a planner setting (default: %(default)s)")
     parser.add_argument("--b", default="strategy=greedy", help="side B (default: %(default)s)")
     parser.add_argument("--metric", default="auc", help="row field compared (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bootstrap (default: %(default)s)")
     parser.add_argument("--json", type=Path, help="also write the summary here")
     parser.add_argument("--per-run", action="store_true", help="print every pair")
     args = parser.parse_args(argv)
-    rows = [json.loads(line) for path in args.results for line in path.read_text().splitlines() if line.strip()]
+    # "source" is the folder a row's results.jsonl lies in: two runs of the same code-level settings
+    # (before and after a change) compare as source=DIR_A against source=DIR_B.
+    rows = [{**json.loads(line), "source": path.parent.name}
+            for path in args.results for line in path.read_text().splitlines() if line.strip()]
     a, b = parse_side(args.a), parse_side(args.b)
     pairs = paired(rows, a, b, args.metric)
     if not pairs:
