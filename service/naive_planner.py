@@ -75,9 +75,11 @@ def naive_plan(state, frames, params: PlanParams):
     proxies = replay_proxies(state, frames)
     gaussians = build_gaussians(proxies, state.occupancy.predict(proxies), drop_hidden=state.occupancy.drops_hidden)
     radius = state.collision_radius
-    obstacles = obstacle_points(state.view(), radius / 2.0, obstacle_gaussians(gaussians))
+    view = state.view()
+    obstacles = obstacle_points(view, radius / 2.0, obstacle_gaussians(gaussians))
+    band = body_band(view, radius)
     refused = CollisionChecker(np.zeros((0, 3)), radius, state.refused_segments,  # only the refused moves
-                               band=body_band(state.view(), radius))
+                               band=band)
     d_th = depth_threshold(spec.bounds)
     camera = spec.planning_camera
     visited = {space.state_key(space.snap(pose)) for _, pose in frames}
@@ -91,7 +93,7 @@ def naive_plan(state, frames, params: PlanParams):
             moves = []
             for action, nxt in space.neighbours(beam.states[-1]):
                 pose = space.pose(nxt)
-                if not segment_free(obstacles, here[:3, 3], pose[:3, 3], radius, body_band(state.view(), radius)):
+                if not segment_free(obstacles, here[:3, 3], pose[:3, 3], radius, band):
                     continue
                 if not refused.segments_free(here[None, :3, 3], pose[None, :3, 3])[0]:
                     continue

@@ -29,6 +29,7 @@ from magician.schemas import (
 
 from .collision import Refusal
 from .errors import ServiceError
+from .gaussians import build_gaussians
 from .occupancy import GeometricOccupancy, ObservedFrame, OccupancyModel
 from .point_cloud import cloud_frame
 from .proxies import DepthView, ProxyPoints, proxy_count
@@ -285,8 +286,6 @@ class SessionState:
         ``gaussian_novelty`` [G] (float32; at most ``max_gaussians``, evenly strided, deterministic)
         and ``gaussian_scale`` (metres). Before any frame there are none. The occupancy prediction it
         needs is the one the next plan reuses (cached until the next frame)."""
-        from .gaussians import build_gaussians
-
         occupancy = (self.occupancy.predict(self.proxies) if self.current_pose is not None
                      else torch.zeros(len(self.proxies), device=self.device))  # before any frame: none occupied
         gaussians = build_gaussians(self.proxies, occupancy, drop_hidden=self.occupancy.drops_hidden)
