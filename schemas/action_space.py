@@ -84,6 +84,11 @@ class RobotSpace(BaseModel):
         """The moves from ``state`` as ``(label, new_state)``, in the order ties are broken by."""
         raise NotImplementedError
 
+    @property
+    def max_moves(self) -> int:
+        """The most moves :meth:`neighbours` offers from any state (a beam's children, at most)."""
+        return len(self.MOVES)
+
     def snap(self, T_wc: np.ndarray) -> Any:
         """The state nearest to a camera-to-world pose (how both sides read a pose they were sent)."""
         raise NotImplementedError
@@ -232,7 +237,8 @@ class DroneGridSpace(RobotSpace):
 
 class PlanarSpace(RobotSpace):
     """A wheeled robot: camera at a fixed height and pitch, state (x, y, yaw); actions forward by
-    ``step`` metres, turn left / right by ``turn_deg``. The robot stays inside ``area``."""
+    ``step`` metres, turn left / right by ``turn_deg``, and with ``arcs`` also turn-and-drive moves
+    (turn by ``turn_deg``, then forward by ``step``, as one move). The robot stays inside ``area``."""
 
     kind: Literal["planar"] = "planar"
     area: Box = Field(description="region the camera centre may occupy; its z range is ignored")
@@ -248,7 +254,14 @@ class PlanarSpace(RobotSpace):
         "move; default: a sphere of the collision radius round the camera centre",
     )
 
-    MOVES: ClassVar[tuple[str, ...]] = ("forward", "turn_left", "turn_right")
+    arcs: bool = Field(
+        default=False,
+        description="also offer turn_left_forward and turn_right_forward: turn by turn_deg and drive step metres "
+        "in one move, so that changing heading while driving costs no step spent turning in place",
+    )
+
+    # Every move a planar robot may have; a space without ``arcs`` offers the first three.
+    MOVES: ClassVar[tuple[str, ...]] = ("forward", "turn_left", "turn_right", "turn_left_forward", "turn_right_forward")
 
     @model_validator(mode="after")
     def _body_below_the_camera(self) -> "PlanarSpace":
@@ -269,6 +282,10 @@ class PlanarSpace(RobotSpace):
             raise ValueError(f"step {self.step:g} m is longer than the diagonal of the area ({diagonal:g} m): "
                              "no forward move could stay inside it")
         return self
+
+    @property
+    def max_moves(self) -> int:
+        return 5 if self.arcs else 3
 
     @property
     def n_headings(self) -> int:
@@ -311,6 +328,13 @@ class PlanarSpace(RobotSpace):
             out.append(("forward", (fx, fy, yaw)))
         out.append(("turn_left", (x, y, (yaw + turn) % (2 * math.pi))))
         out.append(("turn_right", (x, y, (yaw - turn) % (2 * math.pi))))
+        if self.arcs:
+            # Turn first, then drive: the body sweeps the straight segment between the two positions,
+            # which is what the planner's and the simulator's collision tests check for any move.
+            for label, new_yaw in (("turn_left_forward", yaw + turn), ("turn_right_forward", yaw - turn)):
+                ax, ay = x + self.step * math.cos(new_yaw), y + self.step * math.sin(new_yaw)
+                if self.inside(ax, ay):
+                    out.append((label, (ax, ay, new_yaw % (2 * math.pi))))
         return out
 
     def camera_centre(self, state: PlanarState) -> np.ndarray:

@@ -205,6 +205,10 @@ STRATEGY_SEARCHES = {
     "magician": ("render", "escape"),
     "greedy": ("render", "escape"),
     "frontier": ("gaussians", "frontier"),
+    # scone marches rays through the lattice (a few MB) instead of rendering; fisher renders at most
+    # MAX_HISTORY_VIEWS + MAX_CANDIDATES views, charged here as a beam search's renders (more).
+    "scone": ("gaussians", "escape"),
+    "fisher": ("render", "frontier"),
     "random": (),
 }
 """What one plan of each strategy runs beyond the collision checker: renders of a beam search, an
@@ -484,7 +488,7 @@ def _render_bytes(spec: SessionSpec, beam_width: int, horizon: int, gaussians: i
     camera = spec.planning_camera
     pixels = camera.width * camera.height
     space = spec.action_space
-    per_depth = beam_width * len(space.MOVES)  # a beam's children: at most one per move
+    per_depth = beam_width * space.max_moves  # a beam's children: at most one per move
     distinct = math.ceil(DISTINCT_POSE_FRACTION * per_depth) if beam_width > 1 else per_depth
     poses = min(distinct * horizon, getattr(space, "n_states", distinct * horizon))
     padded = (camera.width + PAD) * (camera.height + PAD)
@@ -509,7 +513,7 @@ def _largest_bfs_layer(spec: SessionSpec) -> int:
     """Poses of the largest breadth-first layer the frontier search evaluates: a fraction of the
     states it may visit (the space's, at most ``frontier.MAX_BFS_STATES``), at least one move's."""
     states = min(getattr(spec.action_space, "n_states", MAX_BFS_STATES), MAX_BFS_STATES)
-    return max(len(spec.action_space.MOVES), math.ceil(BFS_LAYER_FRACTION * states))
+    return max(spec.action_space.max_moves, math.ceil(BFS_LAYER_FRACTION * states))
 
 
 def tensor_bytes(*objects: object, depth: int = 4) -> int:

@@ -92,6 +92,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="planar: metres the camera centre keeps from surfaces along every move (default: %(default)s)")
     spec.add_argument("--step", type=float, default=defaults.PLANAR_STEP, help="planar: forward move, metres (default: %(default)s)")
     spec.add_argument("--turn-deg", type=float, default=defaults.PLANAR_TURN_DEG, help="planar: turn angle, degrees (default: %(default)s)")
+    spec.add_argument("--no-arcs", dest="arcs", action="store_false",
+                      help="planar: only forward moves and turns in place (default: also turn-and-drive moves)")
     spec.add_argument("--body", choices=("cylinder", "sphere"), default="cylinder",
                       help="planar: collision body, a column from the floor to the camera or a sphere round the camera "
                       "(default: %(default)s)")
@@ -203,7 +205,8 @@ def write_spec(args) -> int:
             scene_name, mesh = scene_mesh(name, args.up_axis, args.seed)
             spec = auto_spec(mesh, scene_name, seed=args.seed, clearance=args.clearance, robot=args.robot,
                              camera_height=args.camera_height, robot_radius=args.robot_radius, step=args.step,
-                             turn_deg=args.turn_deg, pitch_deg=args.pitch_deg, body=args.body)
+                             turn_deg=args.turn_deg, pitch_deg=args.pitch_deg, body=args.body,
+                             arcs=args.arcs)
     except ValueError as exc:
         print(f"magician-sim spec: {exc}", file=sys.stderr)
         return 2

@@ -26,6 +26,7 @@ from magician.service.budget import (
     default_budget_bytes,
     estimate_plan,
     estimate_session,
+    plan_breakdown,
     parse_size,
     physical_memory_bytes,
     process_rss_bytes,
@@ -85,6 +86,15 @@ def test_strategies_are_charged_what_they_run():
     assert random < magician  # no occupancy, Gaussians or renders
     without_escape = estimate_plan(spec_with(), PlanParams(trap_steps=0))
     assert without_escape <= magician
+
+
+def test_every_strategy_has_its_own_charge_and_scone_renders_nothing():
+    assert set(budget.STRATEGY_SEARCHES) == set(STRATEGIES)  # none falls back to the catch-all charge
+    scone, magician = (plan_breakdown(spec_with(strategy=s), PlanParams()) for s in ("scone", "magician"))
+    assert scone["render_chunk"] == scone["view_effects"] == 0 < magician["render_chunk"]
+    assert scone["frontier"] > 0  # its escape searches the frontier
+    fisher = plan_breakdown(spec_with(strategy="fisher"), PlanParams(trap_steps=0))
+    assert fisher["render_chunk"] > 0 and fisher["frontier"] > 0  # renders and its frontier targets, escape or not
 
 
 def test_session_cost_adds_up_and_describes_itself():

@@ -118,7 +118,11 @@ def test_planar_spec_json_round_trip(room_spec, tmp_path):
 def test_planar_spec_gives_the_planar_action_space(room_spec):
     space = room_spec.action_space()
     assert isinstance(space, PlanarSpace)
-    assert (space.camera_height, space.step, space.turn_deg) == (CAMERA_HEIGHT, 0.5, 30.0)
+    assert (space.camera_height, space.step, space.turn_deg, space.arcs) == (CAMERA_HEIGHT, 0.5, 60.0, True)
+    start = room_spec.planar.starts[0].state()
+    labels = [label for label, _ in space.neighbours(start)]
+    assert set(labels) <= set(PlanarSpace.MOVES) and {"turn_left", "turn_right"} <= set(labels)
+    assert len(labels) <= space.max_moves == 5
 
 
 def test_planar_start_pose_is_level_at_the_camera_height(room_spec):

@@ -219,6 +219,19 @@ def test_planar_forward_is_refused_at_the_area_edge():
     assert labels == ["turn_left", "turn_right"]
 
 
+def test_planar_arcs_turn_then_drive_in_one_move_and_stay_inside_the_area():
+    arcs = PLANAR.model_copy(update={"arcs": True})
+    moves = arcs.neighbours((5.0, 5.0, 0.0))
+    assert [label for label, _ in moves] == ["forward", "turn_left", "turn_right", "turn_left_forward",
+                                             "turn_right_forward"]  # the plain moves first: their order breaks ties
+    np.testing.assert_allclose(dict(moves)["turn_left_forward"], (5.0, 6.0, math.pi / 2), atol=1e-12)
+    np.testing.assert_allclose(dict(moves)["turn_right_forward"], (5.0, 4.0, 3 * math.pi / 2), atol=1e-12)
+    edge = [label for label, _ in arcs.neighbours((5.0, 9.5, 0.0))]  # the left arc would leave the area
+    assert edge == ["forward", "turn_left", "turn_right", "turn_right_forward"]
+    assert (PLANAR.max_moves, arcs.max_moves) == (3, 5)
+    assert PlanarSpace.model_validate(arcs.model_dump()) == arcs  # on the wire
+
+
 def test_planar_pose_is_at_camera_height_and_state_round_trips():
     T = PLANAR.pose((2.0, 3.0, math.pi / 2))
     assert T[2, 3] == pytest.approx(1.2)

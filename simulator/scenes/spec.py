@@ -37,9 +37,14 @@ N_STARTS = 5
 
 PLANAR_PITCH_DEG = PlanarSpace.model_fields["pitch_deg"].default
 PLANAR_STEP = PlanarSpace.model_fields["step"].default
-PLANAR_TURN_DEG = PlanarSpace.model_fields["turn_deg"].default
-"""The planar robot's default camera pitch, forward step and turn: the wire contract's
-(:class:`~magician.schemas.PlanarSpace`), so a spec and a session agree unless told otherwise."""
+"""The planar robot's default camera pitch and forward step: the wire contract's
+(:class:`~magician.schemas.PlanarSpace`)."""
+PLANAR_TURN_DEG = 60.0
+"""The planar robot's turn in a generated spec (a spec always tells its session its turn; the wire's
+own default stays 30 degrees). With 30-degree turns and no turn-and-drive moves the indoor robots
+spent 28-38 % of their steps turning in place without gaining coverage (issue 12): a quarter turn
+cost three steps that see nothing new once a room is seen. Turns of 60 degrees still overlap the
+sensor's 92-degree horizontal field of view by a third."""
 
 PLANAR_ROBOT_RADIUS = 0.3
 """Default radius of the planar robot's body around its camera centre, metres."""
@@ -93,6 +98,10 @@ class PlanarRobotSpec(BaseModel):
     robot_radius: float = Field(default=PLANAR_ROBOT_RADIUS, gt=0.0, description="metres the body keeps from any surface")
     body: Literal["cylinder", "sphere"] = Field(
         default="cylinder", description="collision body: a column from the floor to the camera, or a sphere round the camera")
+    arcs: bool = Field(
+        default=True,
+        description="also offer turn-and-drive moves (turn by turn_deg, then forward by step, as one move); "
+        "false: forward and turns in place only")
     floor_z: Optional[float] = Field(
         default=None, allow_inf_nan=False,
         description="z of the floor the robot drives on, metres; default: found from the mesh when the scene is loaded")
@@ -116,7 +125,7 @@ class PlanarRobotSpec(BaseModel):
 
     def action_space(self) -> PlanarSpace:
         return PlanarSpace(area=self.area, camera_height=self.camera_height, pitch_deg=self.pitch_deg,
-                           step=self.step, turn_deg=self.turn_deg, body_bottom=self.body_bottom)
+                           step=self.step, turn_deg=self.turn_deg, body_bottom=self.body_bottom, arcs=self.arcs)
 
     def with_floor(self, mesh: trimesh.Trimesh) -> "PlanarRobotSpec":
         """This spec with ``floor_z`` found from ``mesh`` (:func:`floor_height`) where it was not given."""
@@ -311,6 +320,7 @@ def auto_spec(
     turn_deg: float = PLANAR_TURN_DEG,
     pitch_deg: float = PLANAR_PITCH_DEG,
     body: str = "cylinder",
+    arcs: bool = True,
 ) -> SceneSpec:
     """A spec derived from the mesh, with five start poses sampled from ``seed``.
 
@@ -326,7 +336,7 @@ def auto_spec(
     """
     if robot == "planar":
         return planar_spec(mesh, name, seed=seed, camera_height=camera_height, robot_radius=robot_radius,
-                           step=step, turn_deg=turn_deg, pitch_deg=pitch_deg, body=body)
+                           step=step, turn_deg=turn_deg, pitch_deg=pitch_deg, body=body, arcs=arcs)
     if robot != "drone":
         raise ValueError(f"robot must be 'drone' or 'planar', got {robot!r}")
     bounds = _scene_bounds(mesh)
@@ -472,6 +482,7 @@ def planar_spec(
     turn_deg: float = PLANAR_TURN_DEG,
     pitch_deg: float = PLANAR_PITCH_DEG,
     body: str = "cylinder",
+    arcs: bool = True,
 ) -> SceneSpec:
     """A planar-robot spec for an indoor mesh.
 
@@ -523,7 +534,7 @@ def planar_spec(
 
     rng = np.random.default_rng(seed)
     settings = dict(area=area, camera_height=camera_height, pitch_deg=pitch_deg, step=step, turn_deg=turn_deg,
-                    robot_radius=robot_radius, body=body, floor_z=floor)
+                    robot_radius=robot_radius, body=body, floor_z=floor, arcs=arcs)
     n_yaws = heading_count(turn_deg)
     order = rng.permutation(len(region))
     yaws = 360.0 * rng.integers(n_yaws, size=len(order)) / n_yaws
