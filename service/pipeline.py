@@ -83,25 +83,52 @@ def body_band(view: SessionView, radius: float) -> tuple[float, float] | None:
     return min(bottom + view.proxies.spacing, top), top
 
 
+MARGIN_FRACTIONS = (1.0, 0.5, 0.25)
+"""The fractions of the collision radius a plan tries, in turn, until some translation from the
+current position keeps it. The radius is a margin for a sparse map, not the robot's size (the
+drone's safety layer keeps 0.5 m; the planner's radius is a tenth of a move, 1.5 m on amphitheatre),
+so a robot can stand where every move passes within the radius of something: fisher on
+amphitheatre descended into the seating and then only turned for 88 steps while climbing out was
+free. The robot's safety layer still refuses a move that would really hit, and the refusal then
+blocks it."""
+
+
 def collision_checker(view: SessionView, gaussians: ImaginedGaussians | None = None) -> CollisionChecker:
     """Moves must keep the session's collision radius from the map (and the Gaussians, if given) and
     avoid the refused moves and their patches.
 
-    A refusal never removes the last way out: when the refusal patches would block every translation
-    from the current position that the map and the refused segments leave free, this plan goes without
-    the patches (the refused segments themselves stay blocked both ways)."""
-    radius = view.collision_radius
+    Neither a margin nor a refusal removes the last way out. When the refusal patches would block
+    every translation from the current position that the map and the refused segments leave free,
+    this plan goes without the patches (the refused segments themselves stay blocked both ways); when
+    no translation keeps the radius even so, it plans with the largest of :data:`MARGIN_FRACTIONS` of
+    it that lets one through (none does: the full radius, and the plan says ``no_free_move``)."""
     extra = None if gaussians is None else obstacle_gaussians(gaussians)
+    starts, ends = root_translations(view)
+    first = None
+    for fraction in MARGIN_FRACTIONS:
+        checker, free = _checker_at(view, view.collision_radius * fraction, extra, starts, ends)
+        first = first or checker
+        if free or not len(ends):
+            return checker
+    return first
+
+
+def _checker_at(view: SessionView, radius: float, extra: torch.Tensor | None, starts: np.ndarray,
+                ends: np.ndarray) -> tuple[CollisionChecker, bool]:
+    """The checker of ``radius`` (without the refusal patches if they alone would block every one of
+    the translations ``starts`` -> ``ends``) and whether it lets any of them through."""
     points = obstacle_points(view, radius / 2.0, extra)
     band = body_band(view, radius)
     checker = CollisionChecker(points, radius, view.refused_segments, band=band)
+    if not len(ends):
+        return checker, False
+    if checker.segments_free(starts, ends).any():
+        return checker, True
     if checker.n_patch_points:
-        starts, ends = root_translations(view)
-        if len(ends) and not checker.segments_free(starts, ends).any():
-            bare = CollisionChecker(points, radius, view.refused_segments, patches=False, band=band)
-            if bare.segments_free(starts, ends).any():
-                return bare
-    return checker
+        bare = CollisionChecker(points, radius, view.refused_segments, patches=False, band=band)
+        if bare.segments_free(starts, ends).any():
+            return bare, True
+    return checker, False
 
 
 def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, greedy: bool = False) -> PlanOutcome:

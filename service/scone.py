@@ -47,6 +47,9 @@ from .traps import find_trap, plan_escape, root_exits
 
 SAMPLES_PER_VIEW = 512
 """Monte-Carlo samples per candidate view (SCONE samples a few thousand points per view on a GPU)."""
+NOTHING_TO_SEE = 0.5
+"""A visibility gain below half a proxy point (of novel, occupied, visible volume) is nothing to
+gain: the trap test's floor in scone's unit (the rendered gains' floor is in pixels)."""
 MARCH_STEP_SPACINGS = 0.5
 """Ray-marching step of the visibility, in proxy spacings: no lattice cell a ray crosses by more
 than half a spacing is skipped."""
@@ -169,7 +172,7 @@ def plan_scone(view: SessionView, params: PlanParams, return_beams: bool = False
         status = PlanStatus.EXPLORED
         reason = (f"best visibility gain {gains[best]:.2f} is below {params.explored_fraction:g} x the first plan's "
                   f"{reference:.2f}: nothing novel left within reach")
-    trap = find_trap(view, params, gains[best], exits)
+    trap = find_trap(view, params, gains[best], exits, nothing=NOTHING_TO_SEE)
     if trap is not None:
         escape = plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams)
         if escape is not None:  # the escape path is the frontier's; the draws still happened

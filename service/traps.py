@@ -91,16 +91,20 @@ class Trap:
     """The robot has only turned for a while: the escape goes to a position it has never been at."""
 
 
-def find_trap(view: SessionView, params: PlanParams, best_total: float, exits: Exits) -> Trap | None:
+def find_trap(view: SessionView, params: PlanParams, best_total: float, exits: Exits,
+              nothing: float | None = None) -> Trap | None:
     """Why the robot is trapped although it could translate, or ``None``: it has not translated for
     ``trap_steps`` frames, or the best beam gains nothing over the whole horizon (``trap_steps`` 0:
-    never)."""
+    never). ``nothing``: the gain that counts as nothing, in the strategy's own unit (default:
+    :data:`TRAP_GAIN_FRACTION` of the planning frame's pixels, for the rendered gains)."""
     if params.trap_steps == 0 or exits.n_free == 0:
         return None
     if view.frames_since_translation >= params.trap_steps:
         return Trap(f"no translation for {view.frames_since_translation} frames (trap_steps {params.trap_steps})", True)
     camera = view.spec.planning_camera
-    if best_total < TRAP_GAIN_FRACTION * camera.width * camera.height:
+    if nothing is None:
+        nothing = TRAP_GAIN_FRACTION * camera.width * camera.height
+    if best_total < nothing:
         return Trap(f"best accumulated gain {best_total:.2g} over the horizon while {exits.n_free} translations "
                     "are free", False)
     return None

@@ -120,13 +120,14 @@ def test_planned_moves_keep_clear_of_the_mapped_surface(world):
 
 
 def test_no_free_move_is_a_status_not_an_error():
-    # A closed 6 m room, mapped all around; without rotations every move is a translation towards a wall.
+    # A closed 6 m room, mapped all around; without rotations every move is a translation towards a wall,
+    # ending 1 m from it: within the 4.5 m radius and within a quarter of it (the last margin tried).
     room = trimesh.creation.box(extents=(6.0, 6.0, 6.0))
     box = Box(min=(-3, -3, -3), max=(3, 3, 3))
     space = DroneGridSpace(camera_box=box, nx=3, ny=3, nz=3, n_elevation=1, n_azimuth=1)
     spec = SessionSpec(bounds=box, action_space=space, sensor_intrinsics=SENSOR, planning_intrinsics=PLANNING,
                        sensor_range=20.0, strategy="magician", params=PlanParams(beam_width=2, horizon=2),
-                       planner=PlannerOptions(proxy_density=0.05, collision_radius=2.5))
+                       planner=PlannerOptions(proxy_density=0.05, collision_radius=4.5))
     state = SessionState("room", spec, torch.device("cpu"), STRATEGIES[spec.strategy])
     sensor = DepthSensor(room, SENSOR, max_range=20.0)
     views = [(0.0, a) for a in (0.0, np.pi / 2, np.pi, 3 * np.pi / 2)] + [(1.2, 0.0), (-1.2, 0.0)]

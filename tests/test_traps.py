@@ -24,6 +24,7 @@ from magician.service.pipeline import collision_checker, obstacle_points, root_e
 from magician.service.session_state import SessionState
 from magician.service.session_view import PlanUpdate
 from magician.service.strategies import STRATEGIES
+from magician.service.traps import find_trap
 from magician.simulator.episode import EpisodeConfig, _EpisodeLoop, execute_action
 from magician.simulator.metrics import CoverageTracker
 from magician.simulator.pose_noise import PoseNoise
@@ -387,19 +388,44 @@ def test_a_wheeled_robot_refused_forward_turns_and_drives_on():
 
 
 def test_a_drone_walled_in_by_its_map_is_no_free_move_not_ok_with_rotations():
-    """Every translation from the centre of a closed, mapped room passes too close to a wall: the
-    drone can still turn, and the plan does so, but its status is no_free_move, not ok."""
+    """Every translation from the centre of a closed, mapped room passes too close to a wall, even at
+    a quarter of the radius (each move ends 1 m from a wall; 4.5 m / 4 = 1.125 m): the drone can
+    still turn, and the plan does so, but its status is no_free_move, not ok."""
     room = trimesh.creation.box(extents=(6.0, 6.0, 6.0))
     box = Box(min=(-3, -3, -3), max=(3, 3, 3))
     space = DroneGridSpace(camera_box=box, nx=3, ny=3, nz=3, n_elevation=3, n_azimuth=4)
     sensor = DepthSensor(room, SENSOR, max_range=20.0)
-    state = make_state(space, box, radius=2.5, sensor_range=20.0, beam_width=2, horizon=2)
+    state = make_state(space, box, radius=4.5, sensor_range=20.0, beam_width=2, horizon=2)
     for elevation, azimuth in [(1, k) for k in range(4)] + [(0, 0), (2, 0)]:  # around, down, up
         observe(state, sensor, space.pose((1, 1, 1, elevation, azimuth)))
     plan = state.plan(state.spec.params)
     assert plan.status is PlanStatus.NO_FREE_MOVE, plan.reason
     assert "6 translations blocked" in plan.reason and "only rotations" in plan.reason
     assert plan.actions and all(a.startswith(("elev", "azim")) for a in plan.actions)
+
+
+def test_a_margin_wider_than_the_room_never_removes_the_last_way_out():
+    """The same room with a 2.5 m radius: every move ends 1 m from a wall, inside the radius, yet the
+    drone (its safety layer keeps 0.5 m) can make them. The plan tries half and a quarter of the
+    radius before it gives up, and at 0.625 m the moves are free: it translates, status ok."""
+    room = trimesh.util.concatenate([slab(lo, hi) for lo, hi in (  # six walls: the drone's air is free
+        ((-3.1, -3, -3), (-3, 3, 3)), ((3, -3, -3), (3.1, 3, 3)), ((-3, -3.1, -3), (3, -3, 3)),
+        ((-3, 3, -3), (3, 3.1, 3)), ((-3, -3, -3.1), (3, 3, -3)), ((-3, -3, 3), (3, 3, 3.1)))])
+    box = Box(min=(-3, -3, -3), max=(3, 3, 3))
+    space = DroneGridSpace(camera_box=box, nx=3, ny=3, nz=3, n_elevation=3, n_azimuth=4)
+    sensor = DepthSensor(room, SENSOR, max_range=20.0)
+    state = make_state(space, box, radius=2.5, sensor_range=20.0, beam_width=2, horizon=2)
+    for elevation, azimuth in [(1, k) for k in range(4)] + [(0, 0), (2, 0)]:
+        observe(state, sensor, space.pose((1, 1, 1, elevation, azimuth)))
+    checker = view_checker(state)
+    assert checker.radius == pytest.approx(2.5 / 4)
+    starts, ends = root_translations(state.view())
+    assert checker.segments_free(starts, ends).all()
+    drone = Robot(room, clearance=0.5)
+    assert all(drone.segment_is_free(a, b) for a, b in zip(starts, ends))  # the robot agrees
+    plan = state.plan(state.spec.params)
+    assert plan.status is not PlanStatus.NO_FREE_MOVE, plan.reason
+    assert any(a.endswith(("+", "-")) and not a.startswith(("elev", "azim")) for a in plan.actions), plan.actions
 
 
 # ---------------------------------------------------------------- traps and escapes
@@ -445,6 +471,23 @@ def test_a_start_that_sees_nothing_escapes_instead_of_a_silent_ok(open_field):
     assert plan.actions
     off = state.plan(state.spec.params.merged(trap_steps=0))
     assert off.status is PlanStatus.OK and sum(off.gains) == 0.0  # what every plan said before
+
+
+def test_scone_judges_a_trap_by_its_own_unit_of_gain(open_field):
+    """scone's gain is in proxy points, not pixels: its trap floor is half a proxy point, where the
+    rendered gains' is a thousandth of the planning frame (1.3 pixels here). Looking at the sky is
+    no trap for scone: the never-seen volume around it (occupancy 0.5) is worth a look."""
+    _, _, bounds, sensor = open_field
+    space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=5, ny=5, nz=3,
+                           n_elevation=3, n_azimuth=4)
+    state = make_state(space, bounds, strategy="scone")
+    observe(state, sensor, space.pose((2, 2, 2, 2, 0)))
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.OK and plan.gains[0] > 0.5, plan.reason
+    exits = root_exits(state.view(), view_checker(state))
+    assert find_trap(state.view(), state.spec.params, 0.4, exits, nothing=0.5) is not None
+    assert find_trap(state.view(), state.spec.params, 0.6, exits, nothing=0.5) is None
+    assert find_trap(state.view(), state.spec.params, 0.6, exits) is not None  # the pixel floor is 1.3
 
 
 def test_an_episode_records_its_escapes(open_field):
