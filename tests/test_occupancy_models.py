@@ -28,12 +28,12 @@ from magician.simulator.sensor import DepthSensor
 K = Intrinsics.from_vertical_fov(64, 48)
 BOUNDS = Box(min=(-4.0, -8.0, 0.0), max=(14.0, 8.0, 10.0))
 RANGE = 30.0
-AUROC_FLOOR = 0.75
-"""Occluded-cell AUROC the shipped weights must reach on the held-out snapshots. When unet_v1 shipped
-(2026-12) it measured 0.942 against geometric's 0.857; on 2026-12-18 the same commit measured 0.792
-against 0.702 on a fresh machine (the random episode that makes the snapshots visits other poses; the
-cause is not identified, the model and its recorded prediction are unchanged). The floor guards
-against a broken model, and the test also asks that learned beat geometric."""
+AUROC_FLOOR = 0.85
+"""Occluded-cell AUROC the shipped weights must reach on the held-out snapshots: the frames at the
+held-out scene's first 2 and 5 start poses (no planner picks them). On 2026-12-22 unet_v1 measured
+0.923 against geometric's 0.672 there (seeds 1 and 2: 0.944 / 0.691, 0.918 / 0.688). The snapshots
+of a random episode, used before, moved between 0.79 and 0.94 on the same weights as the action
+space and the collision test changed."""
 
 
 def block_scene() -> trimesh.Trimesh:
@@ -214,13 +214,13 @@ def test_unknown_weights_are_invalid_argument_over_the_wire(client, small_spec):
 
 
 def test_shipped_weights_beat_the_geometric_model_on_a_fixed_held_out_snapshot_set():
-    """A floor on what the shipped model must do on data it never saw: a short episode on the
-    held-out generator (benchmark seed 0)."""
+    """A floor on what the shipped model must do on data it never saw: views of the held-out
+    generator (benchmark seed 0) from its fixed start poses."""
     from magician.training.quality import quality_table
     from magician.training.scenes import HELD_OUT_KIND, labelled_scene
-    from magician.training.snapshots import run_episode
+    from magician.training.snapshots import start_pose_snapshots
 
-    snapshots = run_episode(labelled_scene(HELD_OUT_KIND, 0), "random", 0.5, 0, steps=(2, 6))
+    snapshots = start_pose_snapshots(labelled_scene(HELD_OUT_KIND, 0), 0.5, 0)
     table = quality_table(snapshots, {"geometric": GeometricOccupancy(),
                                       "learned": LearnedOccupancy(shared_weights(DEFAULT_WEIGHTS))})
     learned, geometric = table["learned"]["occluded"], table["geometric"]["occluded"]

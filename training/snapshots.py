@@ -137,3 +137,26 @@ def load_snapshots(path: Path) -> list[Snapshot]:
         out.append(Snapshot(data[f"{i}/bounds"], count, seed, state, data[f"{i}/labels"].astype(bool),
                             ast.literal_eval(str(data[f"{i}/meta"]))))
     return out
+
+
+def start_pose_snapshots(labelled: LabelledScene, density: float, seed: int, counts: Sequence[int] = (2, 5)) -> list[Snapshot]:
+    """Snapshots after integrating the frames at the scene's first ``k`` start poses, for each ``k`` in
+    ``counts``: no planner chooses the views, so the set stays put when a strategy, the action space
+    or the collision test changes (a random episode's snapshots moved the shipped model's occluded
+    AUROC between 0.79 and 0.94 on unchanged weights as such changes landed)."""
+    scene = labelled.scene
+    rig = simulator_for(scene)
+    spec = SessionSpec(bounds=scene.spec.bounds, action_space=scene.spec.action_space(),
+                       sensor_intrinsics=rig.sensor.intrinsics, sensor_range=scene.spec.sensor_range,
+                       strategy="random", seed=seed, planner=PlannerOptions(proxy_density=density))
+    state = SessionState("snapshots", spec, torch.device("cpu"), STRATEGIES["random"])
+    labels = labelled.labels(state.proxies.positions.numpy(), state.proxies.spacing)
+    meta = {"scene": scene.name, "kind": labelled.kind, "strategy": "start_poses", "density": density,
+            "robot": scene.spec.robot}
+    snapshots = []
+    for k in range(max(counts)):
+        pose = scene.spec.start_pose(k % scene.spec.n_starts)
+        state.integrate(ObserveRequest(seq=k, depth=rig.sensor.render(pose), pose=pose))
+        if k + 1 in counts:
+            snapshots.append(capture(state.proxies, labels, {**meta, "step": k + 1}, proxy_count(density), seed))
+    return snapshots
