@@ -326,6 +326,12 @@ def test_a_planar_run_is_keyed_with_its_discount_and_its_cylinder_body():
     scene = load_scene("indoor_simple")
     key = json.loads(Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings()).key(scene))[-1]
     assert key["discount"] == 1.0 and key["body"] == "cylinder"
+    assert (key["turn_deg"], key["arcs"]) == (60.0, True)  # rows of 30-degree turns are not reused either
+    old_moves = scene.spec.model_copy(update={"planar": scene.spec.planar.model_copy(update={"turn_deg": 30.0,
+                                                                                          "arcs": False})})
+    old = json.loads(Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings()).key(
+        scene.__class__(name=scene.name, mesh=scene.mesh, spec=old_moves, hash=scene.hash)))[-1]
+    assert "turn_deg" not in old and "arcs" not in old and old["body"] == "cylinder"
     assert Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings(discount=1.0)).key(scene) == \
         Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings()).key(scene)
     legacy = json.loads(Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings(discount=0.7)).key(scene))[-1]

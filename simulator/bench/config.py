@@ -204,16 +204,27 @@ class Run:
         """The key of this run on ``scene`` (its loaded :class:`~magician.simulator.scenes.mesh.Scene`).
 
         A planar robot with the cylinder body (issue 12) adds ``"body"``: runs recorded with the
-        sphere body keep their keys and are not taken for runs of the cylinder."""
+        sphere body keep their keys and are not taken for runs of the cylinder. One whose moves are
+        not the old 30-degree turns without turn-and-drive moves adds ``"turn_deg"`` and ``"arcs"``
+        (the scene's hash is its mesh's, blind to the spec)."""
         settings = self.settings_on(scene).as_dict()
-        if scene.spec.robot == "planar" and scene.spec.planar.body != "sphere":
-            settings["body"] = scene.spec.planar.body
+        if scene.spec.robot == "planar":
+            planar = scene.spec.planar
+            if planar.body != "sphere":
+                settings["body"] = planar.body
+            if (planar.turn_deg, planar.arcs) != (LEGACY_TURN_DEG, False):
+                settings["turn_deg"], settings["arcs"] = planar.turn_deg, planar.arcs
         return run_key(scene.name, scene.hash, self.strategy, self.start, self.steps, self.seed, settings)
 
     def label(self) -> str:
         swept = "".join(f" {name}={value:g}" if isinstance(value, (int, float)) else f" {name}={value}"
                         for name, value in self.sweep)
         return f"{self.scene}/{self.strategy}/start{self.start}{swept}"
+
+
+LEGACY_TURN_DEG = 30.0
+"""The planar robots' turn before turn-and-drive moves and 60-degree turns (issue 12): runs of it keep
+their keys."""
 
 
 def run_key(scene: str, scene_hash: str, strategy: str, start: int, steps: int, seed: int, settings: dict) -> str:
