@@ -365,8 +365,9 @@ def frontier_targets(space: RobotSpace, root: Any, frontier: np.ndarray, checker
 def plan_fisher(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
     """FisherRF-style: the collision-checked path to the frontier pose of largest expected
     information gain (ties: the nearest, in BFS order). The gain is on the goal's step, the moves on
-    the way there gain 0 (they are not scored); the path is cut at ``params.horizon`` moves, and the
-    next plan picks again from wherever the robot then is."""
+    the way there gain 0 (they are not scored); the path is cut at ``params.horizon`` moves, all of
+    them are to be executed (``execute_steps``), and the next plan picks again from wherever the
+    robot then is."""
     t0 = time.perf_counter()
     spec = view.spec
     space = spec.action_space
@@ -420,4 +421,8 @@ def plan_fisher(view: SessionView, params: PlanParams, return_beams: bool = Fals
                             reason=exits.blocked_reason(view.collision_radius, rotations=bool(actions)))
     reason = (f"best of {len(goals)} frontier poses by expected information gain {scores[best]:.3g}, {n_moves} moves "
               f"away ({targets.n_frontier} frontier points)")
-    return plan_outcome(view, params, poses, actions, gains, stats, reason=reason, beams=beams)
+    # FisherRF selects a view and goes there: the robot executes the whole path (up to the horizon)
+    # before it asks again. Re-selecting after every move made it flip between targets on opposite
+    # sides (lattice_tower: 37 distinct positions in 100 steps, final coverage 0.34).
+    travel = params.merged(execute_steps=len(actions))
+    return plan_outcome(view, travel, poses, actions, gains, stats, reason=reason, beams=beams)

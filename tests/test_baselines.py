@@ -190,6 +190,8 @@ def test_same_seed_same_frames_same_plan(world, strategy):
     assert a.actions and a.actions == b.actions and a.gains == b.gains and np.array_equal(a.poses, b.poses)
     assert [beam.gain for beam in a.beams] == [beam.gain for beam in b.beams]
     assert len(a.beams) > 1 and a.beams[0].gain == max(beam.gain for beam in a.beams) > 0
+    # fisher goes to the view it chose (FisherRF); scone takes its one step and looks again
+    assert a.execute_steps == (len(a.actions) if strategy == "fisher" else 1)
 
 
 def test_scone_draws_from_the_session_generator(world):
