@@ -232,9 +232,12 @@ def tables_markdown(rows: Sequence[dict]) -> str:
     rows = with_episode_metrics(rows)
     parts = ["# Benchmark tables", "",
              "Cells are `mean ± std` over start poses (population std, ddof = 0). An **Average** row is the "
-             "mean of its scenes' means ± the mean of their stds. Strategies are named as in DESIGN §7 "
-             "(`greedy` is the one-step best view on the same gain, `frontier` a frontier-based explorer, "
-             "`random` a random walk); they are not the paper's SCONE / MACARONS / FisherRF rows.", ""]
+             "mean of its scenes' means ± the mean of their stds. Strategies are named as in DESIGN §7, in "
+             "the column order of supplementary Tables 6-7: `random` a random walk, `scone` a SCONE-style "
+             "one-step volumetric visibility gain, `greedy` the one-step best view on MAGICIAN's gain "
+             "(MACARONS-style), `fisher` a FisherRF-style choice among frontier poses, `frontier` a "
+             "frontier-based explorer. They are this project's implementations, not the papers' code or "
+             "numbers.", ""]
     groups = main_groups(rows)
     if not groups:
         parts += ["No finished run yet.", ""]
