@@ -104,13 +104,14 @@ def collision_checker(view: SessionView, gaussians: ImaginedGaussians | None = N
     it that lets one through (none does: the full radius, and the plan says ``no_free_move``)."""
     extra = None if gaussians is None else obstacle_gaussians(gaussians)
     starts, ends = root_translations(view)
-    first = None
-    for fraction in MARGIN_FRACTIONS:
+    full, free = _checker_at(view, view.collision_radius, extra, starts, ends)
+    if free or not len(ends):
+        return full
+    for fraction in MARGIN_FRACTIONS[1:]:
         checker, free = _checker_at(view, view.collision_radius * fraction, extra, starts, ends)
-        first = first or checker
-        if free or not len(ends):
+        if free:
             return checker
-    return first
+    return full
 
 
 def _checker_at(view: SessionView, radius: float, extra: torch.Tensor | None, starts: np.ndarray,
