@@ -393,7 +393,8 @@ class Session:
 
     def plan(self, timeout: float | None = None, **overrides: Any) -> PlanResult:
         """Ask for a trajectory from the current pose; ``overrides``: any :class:`PlanParams` field
-        (beam_width, horizon, execute_steps, discount, explored_fraction, deadline_s, trap_steps) for
+        (beam_width, horizon, execute_steps, discount, explored_fraction, deadline_s, trap_steps,
+        stall_steps) for
         this call, and return_beams. A ``request_id`` is generated unless given: a retry of this call
         (after a lost reply or a planner restart) gets the same plan, not a second one."""
         overrides.setdefault("request_id", uuid.uuid4().hex)

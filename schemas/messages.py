@@ -74,6 +74,14 @@ class PlanParams(WireModel):
         "unexplored space, at a position not visited yet if it had only turned (status 'escape'); 0 turns trap "
         "detection off",
     )
+    stall_steps: int = Field(
+        default=4, ge=0, le=1000,
+        description="the one-step strategies (greedy, scone, random) are also trapped when this many frames in a row "
+        "added almost nothing to the map (under 0.5 % of a frame's points): each of their moves is chosen for the "
+        "next frame, so frames that show nothing mean the gain is wrong there (greedy on indoor_hard turned in place "
+        "without gain on 36 % of its steps); the escape goes to a position not visited yet; 0 turns this test off "
+        "(trap_steps 0 turns every trap test off)",
+    )
 
     def merged(self, **overrides: Any) -> "PlanParams":
         """These parameters with ``overrides`` (``None`` values ignored), validated again; raises
@@ -265,8 +273,9 @@ class PlanStatus(str, Enum):
     NO_FREE_MOVE = "no_free_move"
     EXPLORED = "explored"
     ESCAPE = "escape"
-    """The robot was trapped (no translation for ``trap_steps`` frames, or nothing to gain within the
-    horizon): the plan leads it to the nearest reachable pose elsewhere that sees unexplored space."""
+    """The robot was trapped (no translation for ``trap_steps`` frames, nothing to gain within the
+    horizon, or for a one-step strategy ``stall_steps`` frames that added nothing to the map): the
+    plan leads it to the nearest reachable pose elsewhere that sees unexplored space."""
     DEADLINE = "deadline"
     """The plan ran out of its time budget (``deadline_s``): the trajectory is the best found so far."""
     CANCELLED = "cancelled"

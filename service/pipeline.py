@@ -27,7 +27,7 @@ from .render import PLANNING_RENDER, GaussianBlocks, gaussian_blocks, render_bat
 from .plan_reply import plan_outcome, visited_keys
 from .search import beam_search
 from .session_view import PlanOutcome, SessionView
-from .traps import find_trap, plan_escape, root_exits, root_translations
+from .traps import find_trap, plan_escape, plan_rest, root_exits, root_translations
 
 def render_effects(
     gaussians: ImaginedGaussians, poses: np.ndarray, intrinsics: Intrinsics, d_th: float, max_range: float,
@@ -187,11 +187,13 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
         status = PlanStatus.EXPLORED
         reason = (f"best accumulated gain {best.total:.2f} is below {params.explored_fraction:g} x the first "
                   f"plan's {reference:.2f}: nothing novel left within reach")
-    trap = find_trap(view, params, best.total, exits)
+    trap = find_trap(view, params, best.total, exits, one_step=greedy)
     if trap is not None:
         escape = plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams)
         if escape is not None:
             return escape
+        if trap.stalled:
+            return plan_rest(view, params, trap, stats, first_plan_gain=first_plan_gain)
         reason += f" ({trap.reason}, but no reachable pose that sees unexplored space is worth an escape)"
     return plan_outcome(view, params, poses, best.actions, best.gains, stats, status=status, reason=reason, beams=beams,
                         first_plan_gain=first_plan_gain)

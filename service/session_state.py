@@ -35,6 +35,7 @@ from .point_cloud import cloud_frame
 from .proxies import DepthView, ProxyPoints, proxy_count
 from .session_view import PlanOutcome, PlanUpdate, SessionView, StopSignal, Strategy
 from .surface_map import SurfaceMap
+from .traps import added_nothing
 
 MAX_POINTS_PER_VOXEL = 4
 MAX_MAP_POINTS = 4_000_000
@@ -94,6 +95,7 @@ class SessionState:
         self.refused_segments: list[Refusal] = []  # moves the robot did not make
         self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (start, first target) positions
         self.frames_since_translation = 0  # trap detection: frames since the camera last translated
+        self.frames_without_growth = 0  # trap detection (one-step strategies): frames in a row that added nothing
         self.reports_move = False  # the client has said what became of a move: no more guessing
         self.camera_poses: list[np.ndarray] = []  # [4, 4] float64 camera-to-world, one per frame
         self.last_seq: int | None = None
@@ -129,6 +131,7 @@ class SessionState:
         swept = self.proxies.sweep(*self._body_path(request.pose), radius, self.spec.action_space.body_band(radius))
         self.occupancy.observe(self.proxies, ObservedFrame(update, swept, np.asarray(request.pose, dtype=np.float64)))
         n_added = self.map.add(inside_t)
+        self.frames_without_growth = self.frames_without_growth + 1 if added_nothing(n_added, len(inside)) else 0
         self.camera_poses.append(np.array(request.pose, dtype=np.float64))
         # The highest seq, not the latest: a client attaching after a restart resumes after it, and
         # frames arriving out of order must not make it resend (and the planner drop) newer ones.
@@ -197,6 +200,7 @@ class SessionState:
             n_plans=self.n_plans,
             rng_state=self.rng.bit_generator.state,
             frames_since_translation=self.frames_since_translation,
+            frames_without_growth=self.frames_without_growth,
         )
 
     def plan(self, params: PlanParams, return_beams: bool = False, stop: StopSignal | None = None) -> PlanResult:
@@ -321,6 +325,7 @@ class SessionState:
                                                                for p in self._last_plan],
             "first_plan_gain": self.first_plan_gain,
             "frames_since_translation": self.frames_since_translation,
+            "frames_without_growth": self.frames_without_growth,
             "reports_move": self.reports_move,
             "last_seq": self.last_seq,
             "recent_seqs": torch.tensor(list(self._recent_order), dtype=torch.int64),
@@ -352,6 +357,7 @@ class SessionState:
         self._last_plan = None if last_plan is None else (last_plan[0].numpy().copy(), last_plan[1].numpy().copy())
         self.first_plan_gain = state["first_plan_gain"]
         self.frames_since_translation = int(state["frames_since_translation"])
+        self.frames_without_growth = int(state.get("frames_without_growth", 0))  # absent from older snapshots
         self.reports_move = bool(state["reports_move"])
         self.last_seq = state["last_seq"]
         self._recent_order = deque(int(s) for s in state["recent_seqs"].tolist())

@@ -84,6 +84,9 @@ class SessionView:
     frames_since_translation: int = 0
     """Frames integrated since the robot last translated (0: the last frame came after a
     translation, or is the first): what trap detection counts."""
+    frames_without_growth: int = 0
+    """The last frames in a row that added almost nothing to the map (:func:`.traps.added_nothing`):
+    what trap detection counts for the one-step strategies."""
     stop: StopSignal = field(default_factory=StopSignal)
     """The plan's deadline and cancellation: long searches poll it and return what they have."""
 

@@ -8,7 +8,9 @@ the session applies. Register a new strategy by adding it to :data:`STRATEGIES` 
 
 from __future__ import annotations
 
+import math
 import time
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -22,6 +24,7 @@ from .pipeline import collision_checker, plan_beam_search, root_exits
 from .plan_reply import plan_outcome, visited_keys
 from .scone import plan_scone
 from .session_view import PlanOutcome, SessionView, Strategy
+from .traps import find_trap, plan_escape, plan_rest
 
 
 def plan_random(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
@@ -62,11 +65,18 @@ def plan_random(view: SessionView, params: PlanParams, return_beams: bool = Fals
         )
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
     exits = root_exits(view, checker)
+    drawn = rng.bit_generator.state
     if exits.n_moves and not exits.n_free:  # turning in place is all it can do: say so
         return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.NO_FREE_MOVE, beams=beams,
-                            reason=exits.blocked_reason(view.collision_radius, rotations=True),
-                            rng_state=rng.bit_generator.state)
-    return plan_outcome(view, params, poses, actions, gains, stats, beams=beams, rng_state=rng.bit_generator.state)
+                            reason=exits.blocked_reason(view.collision_radius, rotations=True), rng_state=drawn)
+    # No gain model, so only the map's growth can tell it is walking in circles (a one-step strategy).
+    trap = find_trap(view, params, math.inf, exits, one_step=True)
+    escape = None if trap is None else plan_escape(view, params, checker, trap, stats, None, return_beams)
+    if escape is not None:  # the escape path is the frontier's; the draws still happened
+        return replace(escape, update=replace(escape.update, rng_state=drawn))
+    if trap is not None and trap.stalled:  # nothing left within reach
+        return plan_rest(view, params, trap, stats, rng_state=drawn)
+    return plan_outcome(view, params, poses, actions, gains, stats, beams=beams, rng_state=drawn)
 
 
 def plan_magician(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:

@@ -4,6 +4,13 @@ A plan that cannot translate says ``no_free_move`` (with what blocked the moves)
 rotations only; and a robot that has not translated for ``trap_steps`` frames, or that has nothing
 to gain over the whole horizon although it could move, is led by the frontier search to the
 nearest reachable pose elsewhere that sees unexplored space (status ``escape``).
+
+A one-step strategy (greedy, scone, random) is also trapped when its last ``stall_steps`` frames
+added almost nothing to the map: each of its moves is chosen for what the next frame will show,
+so frames in a row that show nothing mean its gain is wrong here. Greedy on indoor_hard turned in
+runs of 3-5 with a forward move between, which reset the translation count, and spent 36 % of
+its steps turning without gain. A look-ahead strategy may cross explored space for several
+frames on its way to a view it expects to pay; its horizon's gain is what the trap test judges.
 """
 
 from __future__ import annotations
@@ -23,6 +30,18 @@ from .session_view import PlanOutcome, SessionView
 TRAP_GAIN_FRACTION = 1e-3
 """A best accumulated gain below this fraction of one fully novel planning frame (its pixel count)
 is nothing to gain over the horizon: with free translations, that is a trap, not exploration."""
+
+STALL_GROWTH_FRACTION = 5e-3
+"""A frame that adds fewer new map points than this fraction of its points within the bounds added
+(almost) nothing: on indoor_hard, frames with no ground-truth gain added at most 0.6 % (depth
+noise lands a few points in voxels that are not full yet), frames with a gain of 0.05 % of the
+surface 0.8 % or more."""
+
+
+def added_nothing(n_added: int, n_points: int) -> bool:
+    """The frame's ``n_added`` new map points, of its ``n_points`` within the bounds, are (almost)
+    nothing (see :data:`STALL_GROWTH_FRACTION`); a frame with no point within the bounds is."""
+    return n_added < STALL_GROWTH_FRACTION * n_points or n_points == 0
 
 
 
@@ -89,18 +108,27 @@ class Trap:
     reason: str
     must_move: bool
     """The robot has only turned for a while: the escape goes to a position it has never been at."""
+    stalled: bool = False
+    """A one-step strategy's frames added nothing (``stall_steps``): with no pose at a new position
+    to escape to, it takes one at a visited position; with none at all, it rests
+    (:func:`plan_rest`)."""
 
 
 def find_trap(view: SessionView, params: PlanParams, best_total: float, exits: Exits,
-              nothing: float | None = None) -> Trap | None:
+              nothing: float | None = None, one_step: bool = False) -> Trap | None:
     """Why the robot is trapped although it could translate, or ``None``: it has not translated for
-    ``trap_steps`` frames, or the best beam gains nothing over the whole horizon (``trap_steps`` 0:
-    never). ``nothing``: the gain that counts as nothing, in the strategy's own unit (default:
-    :data:`TRAP_GAIN_FRACTION` of the planning frame's pixels, for the rendered gains)."""
+    ``trap_steps`` frames, or (``one_step``: a strategy that scores the next frame only) its last
+    ``stall_steps`` frames added nothing to the map, or the best beam gains nothing over the whole
+    horizon (``trap_steps`` 0: never). ``nothing``: the gain that counts as nothing, in the
+    strategy's own unit (default: :data:`TRAP_GAIN_FRACTION` of the planning frame's pixels, for
+    the rendered gains)."""
     if params.trap_steps == 0 or exits.n_free == 0:
         return None
     if view.frames_since_translation >= params.trap_steps:
         return Trap(f"no translation for {view.frames_since_translation} frames (trap_steps {params.trap_steps})", True)
+    if one_step and params.stall_steps and view.frames_without_growth >= params.stall_steps:
+        return Trap(f"the last {view.frames_without_growth} frames added almost nothing to the map "
+                    f"(stall_steps {params.stall_steps})", True, stalled=True)
     camera = view.spec.planning_camera
     if nothing is None:
         nothing = TRAP_GAIN_FRACTION * camera.width * camera.height
@@ -118,11 +146,18 @@ def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker
     t0 = time.perf_counter()
     space = view.spec.action_space
     avoid = frozenset(space.position_key(space.snap(pose)) for pose in view.camera_poses) if trap.must_move else frozenset()
-    status, states, actions, n_frontier = frontier_path(
-        space, space.snap(view.current_pose), view.proxies, checker, view.spec.planning_camera,
-        frontier_reach(space, view.spec.sensor_range), visited_keys(space, view.camera_poses),
-        np.array([pose[:3, 3] for pose in view.camera_poses]), avoid_positions=avoid,
-    )
+
+    def search(avoid_positions):
+        return frontier_path(
+            space, space.snap(view.current_pose), view.proxies, checker, view.spec.planning_camera,
+            frontier_reach(space, view.spec.sensor_range), visited_keys(space, view.camera_poses),
+            np.array([pose[:3, 3] for pose in view.camera_poses]), avoid_positions=avoid_positions,
+        )
+
+    status, states, actions, n_frontier = search(avoid)
+    if status != "ok" and trap.stalled and avoid:  # a visited position with a new view beats staying stalled
+        avoid = frozenset()
+        status, states, actions, n_frontier = search(avoid)
     if status != "ok":
         return None
     n_moves = len(actions)
@@ -133,8 +168,19 @@ def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker
     stats = stats.model_copy(update={"time_s": stats.time_s + elapsed,
                                      "stage_times_s": {**stats.stage_times_s, "escape": elapsed}})
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
-    where = "at a position not visited yet " if trap.must_move else ""
+    where = "at a position not visited yet " if avoid else ""
     reason = (f"escape: {trap.reason}; heading for the nearest reachable pose {where}that sees unexplored space, "
               f"{n_moves} moves away ({n_frontier} frontier points)")
     return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.ESCAPE, reason=reason,
                         beams=beams, first_plan_gain=first_plan_gain)
+
+
+def plan_rest(view: SessionView, params: PlanParams, trap: Trap, stats: PlanStats, **outcome) -> PlanOutcome:
+    """A stalled one-step strategy with no reachable pose that sees unexplored space (see
+    :func:`plan_escape`): its gain promises what its frames do not show, and the frontier says
+    nothing within reach is left to see, so the plan is ``explored`` with no move (the robot holds)
+    rather than ``ok`` with one more turn in place. ``outcome``: :func:`.plan_reply.plan_outcome`'s
+    keywords (the update's rng state, the first plan's gain)."""
+    reason = (f"explored: {trap.reason}, and no reachable pose sees unexplored space (the frontier search "
+              "found none): no move")
+    return plan_outcome(view, params, [], [], [], stats, status=PlanStatus.EXPLORED, reason=reason, **outcome)

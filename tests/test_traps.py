@@ -457,6 +457,69 @@ def test_a_robot_that_only_turns_escapes_to_a_position_it_has_never_been_at(turn
     assert plan.gains == [0.0] * len(plan.actions)
 
 
+@pytest.mark.parametrize("strategy", ["greedy", "scone", "random"])
+def test_a_one_step_strategy_whose_frames_add_nothing_escapes(open_field, strategy):
+    """Greedy on indoor_hard turned in runs of 3-5 with a forward move between, which reset the
+    translation count: 36 % of its steps turned in place without gain. A one-step strategy whose
+    last ``stall_steps`` frames added nothing to the map is trapped; a look-ahead one is not judged
+    by it (it may cross explored space on its way to a view)."""
+    _, _, bounds, sensor = open_field
+    space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=5, ny=5, nz=3,
+                           n_elevation=3, n_azimuth=4)
+    states = {name: make_state(space, bounds, strategy=name, beam_width=3, horizon=4, stall_steps=3)
+              for name in (strategy, "magician")}
+    for state in states.values():
+        for i, x in enumerate([1, 2, 1, 2, 1]):  # back and forth: the same two views again and again
+            pose = space.pose((x, 2, 1, 1, 1))
+            observe(state, sensor, pose, MoveReport(outcome="made", target=pose[:3, 3]) if i else None)
+        assert state.frames_since_translation == 0 and state.frames_without_growth == 3
+    state = states[strategy]
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.ESCAPE and "the last 3 frames added almost nothing" in plan.reason, plan.reason
+    visited = {tuple(np.round(p[:3, 3], 6)) for p in state.camera_poses}
+    assert tuple(np.round(plan.poses[-1][:3, 3], 6)) not in visited  # to a position never visited
+    off = state.plan(state.spec.params.merged(stall_steps=0))
+    assert "added almost nothing" not in off.reason
+    look_ahead = states["magician"].plan(states["magician"].spec.params)
+    assert "added almost nothing" not in look_ahead.reason
+
+
+@pytest.mark.parametrize("strategy", ["greedy", "scone", "random"])
+def test_a_stalled_one_step_strategy_with_nothing_left_within_reach_rests(open_field, strategy):
+    """scone on indoor_simple had seen all it could reach (the frontier search: 88 frontier points, none
+    seen from a reachable pose), yet its gain promised never-seen volume, and it turned in place
+    for the last 40 steps saying 'ok'. Stalled with no escape, the plan says 'explored', no move."""
+    _, _, bounds, sensor = open_field
+    space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=2, ny=1, nz=1,
+                           n_elevation=1, n_azimuth=2)
+    state = make_state(space, bounds, strategy=strategy, stall_steps=2)
+    states = [(x, 0, 0, 0, a) for x in range(2) for a in range(2)]
+    for i, s in enumerate(states + states[:2]):  # every pose, then two frames that show nothing new
+        pose = space.pose(s)
+        observe(state, sensor, pose, MoveReport(outcome="made", target=pose[:3, 3]) if i else None)
+    assert state.frames_without_growth == 2
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.EXPLORED and plan.actions == [] and "no move" in plan.reason, plan.reason
+    off = state.plan(state.spec.params.merged(stall_steps=0))
+    assert off.actions  # without the stall test it still moves
+
+
+def test_a_frame_that_maps_new_surface_ends_the_stall(open_field):
+    _, _, bounds, sensor = open_field
+    space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=5, ny=5, nz=3,
+                           n_elevation=3, n_azimuth=4)
+    state = make_state(space, bounds, strategy="greedy")
+    for x in [1, 1, 1]:
+        observe(state, sensor, space.pose((x, 2, 1, 1, 1)))
+    assert state.frames_without_growth == 2
+    observe(state, sensor, space.pose((3, 2, 1, 1, 3)))  # a new view of the slab
+    assert state.frames_without_growth == 0
+    restored = make_state(space, bounds, strategy="greedy")
+    observe(state, sensor, space.pose((3, 2, 1, 1, 3)))
+    restored.load_state_dict(state.state_dict())
+    assert restored.frames_without_growth == state.frames_without_growth == 1
+
+
 def test_a_start_that_sees_nothing_escapes_instead_of_a_silent_ok(open_field):
     """Looking at the sky, the first frame maps nothing: no Gaussian, so every beam gains 0. That
     plan used to say 'ok' and wander in move order; now it heads for the frontier."""
