@@ -275,7 +275,8 @@ class PlanStatus(str, Enum):
     ESCAPE = "escape"
     """The robot was trapped (no translation for ``trap_steps`` frames, nothing to gain within the
     horizon, or for a one-step strategy ``stall_steps`` frames that added nothing to the map): the
-    plan leads it to the nearest reachable pose elsewhere that sees unexplored space."""
+    plan leads it to the nearest reachable pose elsewhere that sees unexplored space, and its
+    ``execute_steps`` is the whole path (up to the horizon)."""
     DEADLINE = "deadline"
     """The plan ran out of its time budget (``deadline_s``): the trajectory is the best found so far."""
     CANCELLED = "cancelled"

@@ -141,8 +141,8 @@ def find_trap(view: SessionView, params: PlanParams, best_total: float, exits: E
 def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker, trap: Trap, stats: PlanStats,
                 first_plan_gain: float | None, return_beams: bool) -> PlanOutcome | None:
     """The frontier path to the nearest reachable pose that sees unexplored space (at a position
-    never visited, if ``trap.must_move``), as an ``escape`` plan (gains 0: the path is not
-    scored); ``None`` if there is none."""
+    never visited, if ``trap.must_move``), as an ``escape`` plan whose moves are all to be executed
+    (up to the horizon; gains 0: the path is not scored); ``None`` if there is none."""
     t0 = time.perf_counter()
     space = view.spec.action_space
     avoid = frozenset(space.position_key(space.snap(pose)) for pose in view.camera_poses) if trap.must_move else frozenset()
@@ -171,7 +171,11 @@ def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker
     where = "at a position not visited yet " if avoid else ""
     reason = (f"escape: {trap.reason}; heading for the nearest reachable pose {where}that sees unexplored space, "
               f"{n_moves} moves away ({n_frontier} frontier points)")
-    return plan_outcome(view, params, poses, actions, gains, stats, status=PlanStatus.ESCAPE, reason=reason,
+    # The robot goes there before it asks again (up to the horizon). Escaping one move at a time, a
+    # wheeled robot turned left and right between two frontier poses at equal distance for 50 steps
+    # (scone, indoor_simple start 0: coverage stuck at 0.27 from step 25 on).
+    travel = params.merged(execute_steps=len(actions))
+    return plan_outcome(view, travel, poses, actions, gains, stats, status=PlanStatus.ESCAPE, reason=reason,
                         beams=beams, first_plan_gain=first_plan_gain)
 
 

@@ -452,6 +452,7 @@ def test_a_robot_that_only_turns_escapes_to_a_position_it_has_never_been_at(turn
     assert off.status is not PlanStatus.ESCAPE
     plan = state.plan(state.spec.params)
     assert plan.status is PlanStatus.ESCAPE and "no translation for 3 frames" in plan.reason, plan.reason
+    assert plan.execute_steps == len(plan.actions)  # the robot goes there before it asks again
     here = state.current_pose[:3, 3]
     assert plan.actions and any(not np.allclose(p[:3, 3], here) for p in plan.poses)
     assert plan.gains == [0.0] * len(plan.actions)
@@ -478,6 +479,7 @@ def test_a_one_step_strategy_whose_frames_add_nothing_escapes(open_field, strate
     assert plan.status is PlanStatus.ESCAPE and "the last 3 frames added almost nothing" in plan.reason, plan.reason
     visited = {tuple(np.round(p[:3, 3], 6)) for p in state.camera_poses}
     assert tuple(np.round(plan.poses[-1][:3, 3], 6)) not in visited  # to a position never visited
+    assert plan.execute_steps == len(plan.actions)
     off = state.plan(state.spec.params.merged(stall_steps=0))
     assert "added almost nothing" not in off.reason
     look_ahead = states["magician"].plan(states["magician"].spec.params)
@@ -502,6 +504,22 @@ def test_a_stalled_one_step_strategy_with_nothing_left_within_reach_rests(open_f
     assert plan.status is PlanStatus.EXPLORED and plan.actions == [] and "no move" in plan.reason, plan.reason
     off = state.plan(state.spec.params.merged(stall_steps=0))
     assert off.actions  # without the stall test it still moves
+
+
+def test_an_escape_is_executed_whole(open_field):
+    """Escaping one move at a time, a wheeled robot turned left and right between two frontier poses
+    at equal distance for 50 steps (scone, indoor_simple start 0). The robot goes all the way."""
+    _, space, bounds, sensor = open_field
+    state = make_state(space, bounds, strategy="greedy", stall_steps=1)
+    around = [(1, 2, 1), (0, 2, 1), (1, 2, 1), (2, 2, 1), (1, 2, 1), (1, 1, 1), (1, 2, 1), (1, 3, 1), (1, 2, 1),
+              (1, 2, 0), (1, 2, 1), (1, 2, 2), (1, 2, 1)]  # every neighbour visited: a new position is 2 moves away
+    for i, index in enumerate(around):
+        pose = space.pose((*index, 0, 0))
+        observe(state, sensor, pose, MoveReport(outcome="made", target=pose[:3, 3]) if i else None)
+    assert state.frames_without_growth >= 1
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.ESCAPE and "at a position not visited yet" in plan.reason, plan.reason
+    assert len(plan.actions) >= 2 and plan.execute_steps == len(plan.actions), (plan.actions, plan.execute_steps)
 
 
 def test_a_frame_that_maps_new_surface_ends_the_stall(open_field):
