@@ -79,8 +79,9 @@ class PlanParams(WireModel):
         description="the one-step strategies (greedy, scone, random) are also trapped when this many frames in a row "
         "added almost nothing to the map (under 0.5 % of a frame's points): each of their moves is chosen for the "
         "next frame, so frames that show nothing mean the gain is wrong there (greedy on indoor_hard turned in place "
-        "without gain on 36 % of its steps); the escape goes to a position not visited yet; 0 turns this test off "
-        "(trap_steps 0 turns every trap test off)",
+        "without gain on 36 % of its steps); the plan is then its best move that translates (status 'escape'; random: "
+        "a random one), the frontier path only if none is free; 0 turns this test off (trap_steps 0 turns every "
+        "trap test off)",
     )
 
     def merged(self, **overrides: Any) -> "PlanParams":
@@ -274,9 +275,9 @@ class PlanStatus(str, Enum):
     EXPLORED = "explored"
     ESCAPE = "escape"
     """The robot was trapped (no translation for ``trap_steps`` frames, nothing to gain within the
-    horizon, or for a one-step strategy ``stall_steps`` frames that added nothing to the map): the
-    plan leads it to the nearest reachable pose elsewhere that sees unexplored space, and its
-    ``execute_steps`` is the whole path (up to the horizon)."""
+    horizon): the plan leads it to the nearest reachable pose elsewhere that sees unexplored space,
+    and its ``execute_steps`` is the whole path (up to the horizon). A one-step strategy whose last
+    ``stall_steps`` frames added nothing to the map escapes with its best move that translates."""
     DEADLINE = "deadline"
     """The plan ran out of its time budget (``deadline_s``): the trajectory is the best found so far."""
     CANCELLED = "cancelled"

@@ -9,8 +9,11 @@ A one-step strategy (greedy, scone, random) is also trapped when its last ``stal
 added almost nothing to the map: each of its moves is chosen for what the next frame will show,
 so frames in a row that show nothing mean its gain is wrong here. Greedy on indoor_hard turned in
 runs of 3-5 with a forward move between, which reset the translation count, and spent 36 % of
-its steps turning without gain. A look-ahead strategy may cross explored space for several
-frames on its way to a view it expects to pay; its horizon's gain is what the trap test judges.
+its steps turning without gain. It then takes its best move that translates: the frontier path
+instead was worse (on indoor_simple, scone's frontier poses showed nothing for 29 frames, and
+"nothing reachable sees unexplored space" came while its own moves still found new rooms). A
+look-ahead strategy may cross explored space for several frames on its way to a view it expects
+to pay; its horizon's gain is what the trap test judges.
 """
 
 from __future__ import annotations
@@ -109,9 +112,8 @@ class Trap:
     must_move: bool
     """The robot has only turned for a while: the escape goes to a position it has never been at."""
     stalled: bool = False
-    """A one-step strategy's frames added nothing (``stall_steps``): with no pose at a new position
-    to escape to, it takes one at a visited position; with none at all, it rests
-    (:func:`plan_rest`)."""
+    """A one-step strategy's frames added nothing (``stall_steps``): it takes its best move that
+    translates (:func:`best_translation`), and the frontier path only if none is free."""
 
 
 def find_trap(view: SessionView, params: PlanParams, best_total: float, exits: Exits,
@@ -147,17 +149,11 @@ def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker
     space = view.spec.action_space
     avoid = frozenset(space.position_key(space.snap(pose)) for pose in view.camera_poses) if trap.must_move else frozenset()
 
-    def search(avoid_positions):
-        return frontier_path(
-            space, space.snap(view.current_pose), view.proxies, checker, view.spec.planning_camera,
-            frontier_reach(space, view.spec.sensor_range), visited_keys(space, view.camera_poses),
-            np.array([pose[:3, 3] for pose in view.camera_poses]), avoid_positions=avoid_positions,
-        )
-
-    status, states, actions, n_frontier = search(avoid)
-    if status != "ok" and trap.stalled and avoid:  # a visited position with a new view beats staying stalled
-        avoid = frozenset()
-        status, states, actions, n_frontier = search(avoid)
+    status, states, actions, n_frontier = frontier_path(
+        space, space.snap(view.current_pose), view.proxies, checker, view.spec.planning_camera,
+        frontier_reach(space, view.spec.sensor_range), visited_keys(space, view.camera_poses),
+        np.array([pose[:3, 3] for pose in view.camera_poses]), avoid_positions=avoid,
+    )
     if status != "ok":
         return None
     n_moves = len(actions)
@@ -179,12 +175,14 @@ def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker
                         beams=beams, first_plan_gain=first_plan_gain)
 
 
-def plan_rest(view: SessionView, params: PlanParams, trap: Trap, stats: PlanStats, **outcome) -> PlanOutcome:
-    """A stalled one-step strategy with no reachable pose that sees unexplored space (see
-    :func:`plan_escape`): its gain promises what its frames do not show, and the frontier says
-    nothing within reach is left to see, so the plan is ``explored`` with no move (the robot holds)
-    rather than ``ok`` with one more turn in place. ``outcome``: :func:`.plan_reply.plan_outcome`'s
-    keywords (the update's rng state, the first plan's gain)."""
-    reason = (f"explored: {trap.reason}, and no reachable pose sees unexplored space (the frontier search "
-              "found none): no move")
-    return plan_outcome(view, params, [], [], [], stats, status=PlanStatus.EXPLORED, reason=reason, **outcome)
+def best_translation(space, root, states, gains) -> int | None:
+    """Index of the best-gain state of ``states`` (children of ``root``) at another position than
+    ``root``'s (ties: the first), or ``None`` if none translates: what a stalled one-step strategy
+    takes instead of one more turn in place."""
+    here = space.position_key(root)
+    moving = [i for i, state in enumerate(states) if space.position_key(state) != here]
+    return max(moving, key=lambda i: (gains[i], -i)) if moving else None
+
+
+def stall_reason(trap: Trap, action: str) -> str:
+    return f"escape: {trap.reason}; its best move that translates ({action}) instead of a turn in place"

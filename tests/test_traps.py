@@ -15,7 +15,7 @@ import trimesh
 from pydantic import ValidationError
 
 from magician.schemas import (
-    Box, DroneGridSpace, Intrinsics, MoveReport, ObserveRequest, PlanarSpace, PlannerOptions, PlanParams, PlanStatus,
+    Box, DroneGridSpace, Intrinsics, MoveReport, ObserveRequest, PlanarSpace, PlannerOptions, PlanParams, PlanStats, PlanStatus,
     SessionSpec, pack, unpack,
 )
 from magician.service.collision import CollisionChecker
@@ -24,7 +24,7 @@ from magician.service.pipeline import collision_checker, obstacle_points, root_e
 from magician.service.session_state import SessionState
 from magician.service.session_view import PlanUpdate
 from magician.service.strategies import STRATEGIES
-from magician.service.traps import find_trap
+from magician.service.traps import Trap, find_trap, plan_escape
 from magician.simulator.episode import EpisodeConfig, _EpisodeLoop, execute_action
 from magician.simulator.metrics import CoverageTracker
 from magician.simulator.pose_noise import PoseNoise
@@ -487,10 +487,9 @@ def test_a_one_step_strategy_whose_frames_add_nothing_escapes(open_field, strate
 
 
 @pytest.mark.parametrize("strategy", ["greedy", "scone", "random"])
-def test_a_stalled_one_step_strategy_with_nothing_left_within_reach_rests(open_field, strategy):
-    """scone on indoor_simple had seen all it could reach (the frontier search: 88 frontier points, none
-    seen from a reachable pose), yet its gain promised never-seen volume, and it turned in place
-    for the last 40 steps saying 'ok'. Stalled with no escape, the plan says 'explored', no move."""
+def test_a_stalled_one_step_strategy_translates_instead_of_turning(open_field, strategy):
+    """Every pose of a 2-position, 2-heading grid seen, and two frames that show nothing new: the
+    plan is the best (for random: a random) move that translates, as an escape, never a turn."""
     _, _, bounds, sensor = open_field
     space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=2, ny=1, nz=1,
                            n_elevation=1, n_azimuth=2)
@@ -501,23 +500,24 @@ def test_a_stalled_one_step_strategy_with_nothing_left_within_reach_rests(open_f
         observe(state, sensor, pose, MoveReport(outcome="made", target=pose[:3, 3]) if i else None)
     assert state.frames_without_growth == 2
     plan = state.plan(state.spec.params)
-    assert plan.status is PlanStatus.EXPLORED and plan.actions == [] and "no move" in plan.reason, plan.reason
-    off = state.plan(state.spec.params.merged(stall_steps=0))
-    assert off.actions  # without the stall test it still moves
+    assert plan.status is PlanStatus.ESCAPE and "instead" in plan.reason, plan.reason
+    assert len(plan.actions) == 1 and not np.allclose(plan.poses[0][:3, 3], state.current_pose[:3, 3])
+    assert state.plan(state.spec.params.merged(stall_steps=0)).status is not PlanStatus.ESCAPE
 
 
 def test_an_escape_is_executed_whole(open_field):
     """Escaping one move at a time, a wheeled robot turned left and right between two frontier poses
     at equal distance for 50 steps (scone, indoor_simple start 0). The robot goes all the way."""
     _, space, bounds, sensor = open_field
-    state = make_state(space, bounds, strategy="greedy", stall_steps=1)
+    state = make_state(space, bounds)
     around = [(1, 2, 1), (0, 2, 1), (1, 2, 1), (2, 2, 1), (1, 2, 1), (1, 1, 1), (1, 2, 1), (1, 3, 1), (1, 2, 1),
               (1, 2, 0), (1, 2, 1), (1, 2, 2), (1, 2, 1)]  # every neighbour visited: a new position is 2 moves away
     for i, index in enumerate(around):
         pose = space.pose((*index, 0, 0))
         observe(state, sensor, pose, MoveReport(outcome="made", target=pose[:3, 3]) if i else None)
-    assert state.frames_without_growth >= 1
-    plan = state.plan(state.spec.params)
+    stats = PlanStats(time_s=0.0)
+    escape = plan_escape(state.view(), state.spec.params, view_checker(state), Trap("a test", True), stats, None, False)
+    plan = escape.result
     assert plan.status is PlanStatus.ESCAPE and "at a position not visited yet" in plan.reason, plan.reason
     assert len(plan.actions) >= 2 and plan.execute_steps == len(plan.actions), (plan.actions, plan.execute_steps)
 
