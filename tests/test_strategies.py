@@ -173,6 +173,34 @@ def test_frontier_goes_to_the_pose_that_sees_most_when_none_sees_enough(world, m
     assert 1 <= len(plan.actions) <= 20
 
 
+def test_count_in_view_counts_what_each_camera_projects_into_its_image():
+    """The batched count (it dominates the frontier BFS) against a plain per-camera projection."""
+    from scipy.spatial.transform import Rotation
+
+    from magician.service.frontier import count_in_view
+
+    rng = np.random.default_rng(3)
+    intrinsics = Intrinsics.from_vertical_fov(48, 27, 60.0)
+    points = rng.uniform(-30, 30, (2000, 3))
+    poses = np.tile(np.eye(4), (50, 1, 1))
+    poses[:, :3, :3] = Rotation.random(50, random_state=4).as_matrix()
+    poses[:, :3, 3] = rng.uniform(-20, 20, (50, 3))
+    want = []
+    for pose in poses:
+        cam = (points - pose[:3, 3]) @ pose[:3, :3]
+        z = cam[:, 2]
+        ahead = z > 0
+        u = np.full(len(points), -1.0)
+        v = np.full(len(points), -1.0)
+        u[ahead] = intrinsics.fx * cam[ahead, 0] / z[ahead] + intrinsics.cx
+        v[ahead] = intrinsics.fy * cam[ahead, 1] / z[ahead] + intrinsics.cy
+        seen = ahead & (u >= 0) & (u < intrinsics.width) & (v >= 0) & (v < intrinsics.height)
+        want.append(int((seen & (np.linalg.norm(points - pose[:3, 3], axis=1) <= 25.0)).sum()))
+    got = count_in_view(points, poses, intrinsics, 25.0)
+    assert got.tolist() == want and sum(want) > 0
+    assert count_in_view(np.zeros((0, 3)), poses, intrinsics, 25.0).tolist() == [0] * 50
+
+
 def test_random_walk_is_seeded_and_avoids_the_mapped_surface(world):
     plans = []
     for seed in (1, 1, 2):
