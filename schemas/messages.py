@@ -276,8 +276,10 @@ class PlanStatus(str, Enum):
     ESCAPE = "escape"
     """The robot was trapped (no translation for ``trap_steps`` frames, nothing to gain within the
     horizon): the plan leads it to the nearest reachable pose elsewhere that sees unexplored space,
-    and its ``execute_steps`` is the whole path (up to the horizon). A one-step strategy whose last
-    ``stall_steps`` frames added nothing to the map escapes with its best move that translates."""
+    and its ``execute_steps`` is the whole path (up to the horizon); a robot that had only turned,
+    with no such pose at a new position, takes its best move that translates instead. A one-step
+    strategy whose last ``stall_steps`` frames added nothing to the map escapes with its best move
+    that translates."""
     DEADLINE = "deadline"
     """The plan ran out of its time budget (``deadline_s``): the trajectory is the best found so far."""
     CANCELLED = "cancelled"

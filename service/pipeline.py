@@ -27,7 +27,8 @@ from .render import PLANNING_RENDER, GaussianBlocks, gaussian_blocks, render_bat
 from .plan_reply import plan_outcome, visited_keys
 from .search import beam_search
 from .session_view import PlanOutcome, SessionView
-from .traps import best_translation, find_trap, plan_escape, root_exits, root_translations, stall_reason
+from .traps import (best_translation, find_trap, plan_escape, root_exits, root_translations, stall_reason,
+                    trap_ways_out)
 
 def render_effects(
     gaussians: ImaginedGaussians, poses: np.ndarray, intrinsics: Intrinsics, d_th: float, max_range: float,
@@ -188,21 +189,26 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
         reason = (f"best accumulated gain {best.total:.2f} is below {params.explored_fraction:g} x the first "
                   f"plan's {reference:.2f}: nothing novel left within reach")
     trap = find_trap(view, params, best.total, exits, one_step=greedy)
-    if trap is not None and trap.stalled:  # greedy: every free move's view, then the best that translates
+
+    def translate_instead() -> PlanOutcome | None:  # every free move's view, then the best that translates
         every = beam_search(space, space.snap(view.current_pose), gaussians.novelty,
                             lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range, blocks),
                             checker, space.max_moves, 1, frozenset(visited_keys(space, view.camera_poses)))
         move = best_translation(space, space.snap(view.current_pose), [b.states[-1] for b in every.beams],
                                 [b.total for b in every.beams])
-        if move is not None:
-            chosen = every.beams[move]
-            return plan_outcome(view, params, [space.pose(chosen.states[-1])], chosen.actions, chosen.gains, stats,
-                                status=PlanStatus.ESCAPE, reason=stall_reason(trap, chosen.actions[0]), beams=beams,
-                                first_plan_gain=first_plan_gain)
+        if move is None:
+            return None
+        chosen = every.beams[move]
+        return plan_outcome(view, params, [space.pose(chosen.states[-1])], chosen.actions, chosen.gains, stats,
+                            status=PlanStatus.ESCAPE, reason=stall_reason(trap, chosen.actions[0]), beams=beams,
+                            first_plan_gain=first_plan_gain)
+
     if trap is not None:
-        escape = plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams)
-        if escape is not None:
-            return escape
+        for way_out in trap_ways_out(trap):
+            outcome = (translate_instead() if way_out == "translate"
+                       else plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams))
+            if outcome is not None:
+                return outcome
         reason += f" ({trap.reason}, but no reachable pose that sees unexplored space is worth an escape)"
     return plan_outcome(view, params, poses, best.actions, best.gains, stats, status=status, reason=reason, beams=beams,
                         first_plan_gain=first_plan_gain)

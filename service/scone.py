@@ -43,7 +43,7 @@ from .pipeline import collision_checker
 from .plan_reply import plan_outcome, visited_keys
 from .proxies import ProxyPoints
 from .session_view import PlanOutcome, SessionView
-from .traps import best_translation, find_trap, plan_escape, root_exits, stall_reason
+from .traps import best_translation, find_trap, plan_escape, root_exits, stall_reason, trap_ways_out
 
 SAMPLES_PER_VIEW = 512
 """Monte-Carlo samples per candidate view (SCONE samples a few thousand points per view on a GPU)."""
@@ -173,16 +173,18 @@ def plan_scone(view: SessionView, params: PlanParams, return_beams: bool = False
         reason = (f"best visibility gain {gains[best]:.2f} is below {params.explored_fraction:g} x the first plan's "
                   f"{reference:.2f}: nothing novel left within reach")
     trap = find_trap(view, params, gains[best], exits, nothing=NOTHING_TO_SEE, one_step=True)
-    if trap is not None and trap.stalled:
-        move = best_translation(space, root, [state for _, state in moves], gains)
-        if move is not None:
-            return plan_outcome(view, params, [space.pose(moves[move][1])], [moves[move][0]], [gains[move]], stats,
-                                status=PlanStatus.ESCAPE, reason=stall_reason(trap, moves[move][0]), beams=beams,
-                                rng_state=drawn, first_plan_gain=first_plan_gain)
+    for way_out in trap_ways_out(trap) if trap is not None else ():
+        if way_out == "translate":
+            move = best_translation(space, root, [state for _, state in moves], gains)
+            if move is not None:
+                return plan_outcome(view, params, [space.pose(moves[move][1])], [moves[move][0]], [gains[move]],
+                                    stats, status=PlanStatus.ESCAPE, reason=stall_reason(trap, moves[move][0]),
+                                    beams=beams, rng_state=drawn, first_plan_gain=first_plan_gain)
+        else:
+            escape = plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams)
+            if escape is not None:  # the escape path is the frontier's; the draws still happened
+                return replace(escape, update=replace(escape.update, rng_state=drawn))
     if trap is not None:
-        escape = plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams)
-        if escape is not None:  # the escape path is the frontier's; the draws still happened
-            return replace(escape, update=replace(escape.update, rng_state=drawn))
         reason += f" ({trap.reason}, but no reachable pose that sees unexplored space is worth an escape)"
     return plan_outcome(view, params, poses, actions, step_gains, stats, status=status, reason=reason, beams=beams,
                         rng_state=drawn, first_plan_gain=first_plan_gain)

@@ -24,7 +24,7 @@ from .pipeline import collision_checker, plan_beam_search, root_exits
 from .plan_reply import plan_outcome, visited_keys
 from .scone import plan_scone
 from .session_view import PlanOutcome, SessionView, Strategy
-from .traps import find_trap, plan_escape
+from .traps import find_trap, plan_escape, trap_ways_out
 
 
 def plan_random(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
@@ -75,15 +75,15 @@ def plan_random(view: SessionView, params: PlanParams, return_beams: bool = Fals
                             reason=exits.blocked_reason(view.collision_radius, rotations=True), rng_state=drawn)
     # No gain model, so only the map's growth can tell it is walking in circles (a one-step strategy).
     trap = find_trap(view, params, math.inf, exits, one_step=True)
-    if trap is not None and trap.stalled and first_moves:
-        action, node = first_moves[int(rng.integers(len(first_moves)))]
-        drawn = rng.bit_generator.state
-        return plan_outcome(view, params, [space.pose(node)], [action], [0.0], stats, status=PlanStatus.ESCAPE,
-                            reason=f"escape: {trap.reason}; a random move that translates ({action}) instead",
-                            rng_state=drawn)
-    escape = None if trap is None else plan_escape(view, params, checker, trap, stats, None, return_beams)
-    if escape is not None:  # the escape path is the frontier's; the draws still happened
-        return replace(escape, update=replace(escape.update, rng_state=drawn))
+    for way_out in trap_ways_out(trap) if trap is not None else ():
+        if way_out == "translate" and first_moves:
+            action, node = first_moves[int(rng.integers(len(first_moves)))]
+            return plan_outcome(view, params, [space.pose(node)], [action], [0.0], stats, status=PlanStatus.ESCAPE,
+                                reason=f"escape: {trap.reason}; a random move that translates ({action}) instead",
+                                rng_state=rng.bit_generator.state)
+        escape = plan_escape(view, params, checker, trap, stats, None, return_beams) if way_out == "frontier" else None
+        if escape is not None:  # the escape path is the frontier's; the draws still happened
+            return replace(escape, update=replace(escape.update, rng_state=drawn))
     return plan_outcome(view, params, poses, actions, gains, stats, beams=beams, rng_state=drawn)
 
 

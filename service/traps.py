@@ -186,3 +186,14 @@ def best_translation(space, root, states, gains) -> int | None:
 
 def stall_reason(trap: Trap, action: str) -> str:
     return f"escape: {trap.reason}; its best move that translates ({action}) instead of a turn in place"
+
+
+def trap_ways_out(trap: Trap) -> tuple[str, ...]:
+    """The ways out a trapped plan tries, in order: ``"frontier"`` (:func:`plan_escape`) and
+    ``"translate"`` (the strategy's best move that translates, :func:`best_translation`). A stalled
+    one-step strategy translates first; a robot that has only turned takes the frontier path, else
+    translates (with no frontier pose at a new position in reach, magician turned left and right for
+    45 steps on indoor_normal start 4, saying 'ok'); one with nothing to gain needs the frontier."""
+    if trap.stalled:
+        return "translate", "frontier"
+    return ("frontier", "translate") if trap.must_move else ("frontier",)

@@ -505,6 +505,26 @@ def test_a_stalled_one_step_strategy_translates_instead_of_turning(open_field, s
     assert state.plan(state.spec.params.merged(stall_steps=0)).status is not PlanStatus.ESCAPE
 
 
+def test_a_robot_that_only_turned_with_no_frontier_pose_left_translates(open_field):
+    """magician on indoor_normal start 4: a refused move, then no frontier pose at a new position in
+    reach, and it turned left and right for 45 steps saying 'ok'. Now it takes its best move that
+    translates."""
+    _, _, bounds, sensor = open_field
+    space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=2, ny=1, nz=1,
+                           n_elevation=1, n_azimuth=2)
+    state = make_state(space, bounds, trap_steps=3)
+    visits = [(0, 0, 0, 0, 0), (1, 0, 0, 0, 0), (1, 0, 0, 0, 1), (0, 0, 0, 0, 1), (0, 0, 0, 0, 0), (0, 0, 0, 0, 1),
+              (0, 0, 0, 0, 0)]  # every pose, then three turns in place
+    for i, s in enumerate(visits):
+        pose = space.pose(s)
+        observe(state, sensor, pose, MoveReport(outcome="made", target=pose[:3, 3]) if i else None)
+    assert state.frames_since_translation == 3
+    plan = state.plan(state.spec.params)
+    assert plan.status is PlanStatus.ESCAPE and "no translation for 3 frames" in plan.reason, plan.reason
+    assert "instead of a turn in place" in plan.reason
+    assert not np.allclose(plan.poses[0][:3, 3], state.current_pose[:3, 3])
+
+
 def test_an_escape_is_executed_whole(open_field):
     """Escaping one move at a time, a wheeled robot turned left and right between two frontier poses
     at equal distance for 50 steps (scone, indoor_simple start 0). The robot goes all the way."""
