@@ -27,8 +27,8 @@ from .render import PLANNING_RENDER, GaussianBlocks, gaussian_blocks, render_bat
 from .plan_reply import plan_outcome, visited_keys
 from .search import beam_search
 from .session_view import PlanOutcome, SessionView
-from .traps import (best_translation, find_trap, plan_escape, root_exits, root_translations, stall_reason,
-                    trap_ways_out)
+from .traps import (best_translation, find_trap, plan_escape, plan_new_position, root_exits, root_translations,
+                    stall_reason, trap_ways_out)
 
 def render_effects(
     gaussians: ImaginedGaussians, poses: np.ndarray, intrinsics: Intrinsics, d_th: float, max_range: float,
@@ -205,8 +205,12 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
 
     if trap is not None:
         for way_out in trap_ways_out(trap):
-            outcome = (translate_instead() if way_out == "translate"
-                       else plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams))
+            if way_out == "translate":
+                outcome = translate_instead()
+            elif way_out == "new_position":
+                outcome = plan_new_position(view, params, checker, trap, stats, first_plan_gain)
+            else:
+                outcome = plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams)
             if outcome is not None:
                 return outcome
         reason += f" ({trap.reason}, but no reachable pose that sees unexplored space is worth an escape)"

@@ -43,7 +43,8 @@ from .pipeline import collision_checker
 from .plan_reply import plan_outcome, visited_keys
 from .proxies import ProxyPoints
 from .session_view import PlanOutcome, SessionView
-from .traps import best_translation, find_trap, plan_escape, root_exits, stall_reason, trap_ways_out
+from .traps import (best_translation, find_trap, plan_escape, plan_new_position, root_exits, stall_reason,
+                    trap_ways_out)
 
 SAMPLES_PER_VIEW = 512
 """Monte-Carlo samples per candidate view (SCONE samples a few thousand points per view on a GPU)."""
@@ -181,7 +182,8 @@ def plan_scone(view: SessionView, params: PlanParams, return_beams: bool = False
                                     stats, status=PlanStatus.ESCAPE, reason=stall_reason(trap, moves[move][0]),
                                     beams=beams, rng_state=drawn, first_plan_gain=first_plan_gain)
         else:
-            escape = plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams)
+            escape = (plan_new_position(view, params, checker, trap, stats, first_plan_gain) if way_out == "new_position"
+                      else plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams))
             if escape is not None:  # the escape path is the frontier's; the draws still happened
                 return replace(escape, update=replace(escape.update, rng_state=drawn))
     if trap is not None:

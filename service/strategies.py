@@ -24,7 +24,7 @@ from .pipeline import collision_checker, plan_beam_search, root_exits
 from .plan_reply import plan_outcome, visited_keys
 from .scone import plan_scone
 from .session_view import PlanOutcome, SessionView, Strategy
-from .traps import find_trap, plan_escape, trap_ways_out
+from .traps import find_trap, plan_escape, plan_new_position, trap_ways_out
 
 
 def plan_random(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
@@ -81,7 +81,10 @@ def plan_random(view: SessionView, params: PlanParams, return_beams: bool = Fals
             return plan_outcome(view, params, [space.pose(node)], [action], [0.0], stats, status=PlanStatus.ESCAPE,
                                 reason=f"escape: {trap.reason}; a random move that translates ({action}) instead",
                                 rng_state=rng.bit_generator.state)
-        escape = plan_escape(view, params, checker, trap, stats, None, return_beams) if way_out == "frontier" else None
+        if way_out == "translate":
+            continue
+        escape = (plan_new_position(view, params, checker, trap, stats, None) if way_out == "new_position"
+                  else plan_escape(view, params, checker, trap, stats, None, return_beams))
         if escape is not None:  # the escape path is the frontier's; the draws still happened
             return replace(escape, update=replace(escape.update, rng_state=drawn))
     return plan_outcome(view, params, poses, actions, gains, stats, beams=beams, rng_state=drawn)

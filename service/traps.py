@@ -26,7 +26,7 @@ import numpy as np
 from magician.schemas import Beam, PlanParams, PlanStats, PlanStatus
 
 from .collision import CollisionChecker
-from .frontier import frontier_path, frontier_reach
+from .frontier import MAX_BFS_STATES, expand_layer, frontier_path, frontier_reach, path_to
 from .plan_reply import plan_outcome, visited_keys
 from .session_view import PlanOutcome, SessionView
 
@@ -190,10 +190,38 @@ def stall_reason(trap: Trap, action: str) -> str:
 
 def trap_ways_out(trap: Trap) -> tuple[str, ...]:
     """The ways out a trapped plan tries, in order: ``"frontier"`` (:func:`plan_escape`) and
-    ``"translate"`` (the strategy's best move that translates, :func:`best_translation`). A stalled
+    ``"translate"`` (the strategy's best move that translates, :func:`best_translation`) and
+    ``"new_position"`` (:func:`plan_new_position`). A stalled
     one-step strategy translates first; a robot that has only turned takes the frontier path, else
-    translates (with no frontier pose at a new position in reach, magician turned left and right for
-    45 steps on indoor_normal start 4, saying 'ok'); one with nothing to gain needs the frontier."""
+    translates, else goes to the nearest new position (with no frontier pose at a new position in
+    reach, magician turned left and right for 45 steps on indoor_normal start 4, saying 'ok'); one
+    with nothing to gain needs the frontier."""
     if trap.stalled:
         return "translate", "frontier"
-    return ("frontier", "translate") if trap.must_move else ("frontier",)
+    return ("frontier", "translate", "new_position") if trap.must_move else ("frontier",)
+
+
+def plan_new_position(view: SessionView, params: PlanParams, checker: CollisionChecker, trap: Trap, stats: PlanStats,
+                      first_plan_gain: float | None) -> PlanOutcome | None:
+    """The shortest free path (turns included) to a position the robot has never been at, as an
+    ``escape`` plan executed whole (up to the horizon), or ``None``: the way out when no move from
+    the current heading translates (magician on indoor_normal start 4 turned left and right where
+    only a half turn led on, and the free translations of :func:`root_exits` need turns first)."""
+    space = view.spec.action_space
+    root = space.snap(view.current_pose)
+    been = {space.position_key(space.snap(pose)) for pose in view.camera_poses}
+    parents: dict = {space.state_key(root): None}
+    layer, free_cache = [root], {}
+    while layer and len(parents) < MAX_BFS_STATES:
+        layer, keys, _ = expand_layer(space, layer, parents, free_cache, checker)
+        goal = next((key for key, state in zip(keys, layer) if space.position_key(state) not in been), None)
+        if goal is not None:
+            states, actions = path_to(parents, goal)
+            n_moves = len(actions)
+            states, actions = states[: params.horizon], actions[: params.horizon]
+            reason = (f"escape: {trap.reason}; no move from this heading translates: heading for the nearest "
+                      f"position not visited yet, {n_moves} moves away")
+            return plan_outcome(view, params.merged(execute_steps=len(actions)), [space.pose(s) for s in states],
+                                actions, [0.0] * len(actions), stats, status=PlanStatus.ESCAPE, reason=reason,
+                                first_plan_gain=first_plan_gain)
+    return None

@@ -24,7 +24,7 @@ from magician.service.pipeline import collision_checker, obstacle_points, root_e
 from magician.service.session_state import SessionState
 from magician.service.session_view import PlanUpdate
 from magician.service.strategies import STRATEGIES
-from magician.service.traps import Trap, find_trap, plan_escape
+from magician.service.traps import Trap, find_trap, plan_escape, plan_new_position
 from magician.simulator.episode import EpisodeConfig, _EpisodeLoop, execute_action
 from magician.simulator.metrics import CoverageTracker
 from magician.simulator.pose_noise import PoseNoise
@@ -523,6 +523,22 @@ def test_a_robot_that_only_turned_with_no_frontier_pose_left_translates(open_fie
     assert plan.status is PlanStatus.ESCAPE and "no translation for 3 frames" in plan.reason, plan.reason
     assert "instead of a turn in place" in plan.reason
     assert not np.allclose(plan.poses[0][:3, 3], state.current_pose[:3, 3])
+
+
+def test_the_last_way_out_is_the_nearest_position_never_visited(open_field):
+    _, space, bounds, sensor = open_field
+    state = make_state(space, bounds)
+    around = [(1, 2, 1), (0, 2, 1), (1, 2, 1), (2, 2, 1), (1, 2, 1), (1, 1, 1), (1, 2, 1), (1, 3, 1), (1, 2, 1),
+              (1, 2, 0), (1, 2, 1), (1, 2, 2), (1, 2, 1)]  # every neighbour visited: a new position is 2 moves away
+    for i, index in enumerate(around):
+        pose = space.pose((*index, 0, 0))
+        observe(state, sensor, pose, MoveReport(outcome="made", target=pose[:3, 3]) if i else None)
+    plan = plan_new_position(state.view(), state.spec.params, view_checker(state), Trap("a test", True),
+                             PlanStats(time_s=0.0), None).result
+    assert plan.status is PlanStatus.ESCAPE and "nearest position not visited yet, 2 moves away" in plan.reason
+    assert len(plan.actions) == plan.execute_steps == 2
+    been = {tuple(np.round(p[:3, 3], 6)) for p in state.camera_poses}
+    assert tuple(np.round(plan.poses[0][:3, 3], 6)) in been and tuple(np.round(plan.poses[-1][:3, 3], 6)) not in been
 
 
 def test_an_escape_is_executed_whole(open_field):
