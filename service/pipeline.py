@@ -133,6 +133,23 @@ def _checker_at(view: SessionView, radius: float, extra: torch.Tensor | None, st
     return checker, False
 
 
+def translation_escape(view: SessionView, params: PlanParams, novelty: torch.Tensor, evaluate, checker: CollisionChecker,
+                       trap, stats: PlanStats, first_plan_gain: float | None, beams) -> PlanOutcome | None:
+    """Every free move's view (``evaluate``, the beam search's), then the best that translates, as
+    an ``escape`` plan of one move; ``None`` if no free move translates."""
+    space = view.spec.action_space
+    root = space.snap(view.current_pose)
+    every = beam_search(space, root, novelty, evaluate, checker, space.max_moves, 1,
+                        frozenset(visited_keys(space, view.camera_poses)))
+    move = best_translation(space, root, [b.states[-1] for b in every.beams], [b.total for b in every.beams])
+    if move is None:
+        return None
+    chosen = every.beams[move]
+    return plan_outcome(view, params, [space.pose(chosen.states[-1])], chosen.actions, chosen.gains, stats,
+                        status=PlanStatus.ESCAPE, reason=stall_reason(trap, chosen.actions[0]), beams=beams,
+                        first_plan_gain=first_plan_gain)
+
+
 def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, greedy: bool = False) -> PlanOutcome:
     """Beam search (or greedy one-step search) over the Imagined-Gaussian coverage gain."""
     t0 = time.perf_counter()
@@ -148,10 +165,13 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
     camera = spec.planning_camera
     space = spec.action_space
     blocks = gaussian_blocks(gaussians.means, gaussians.opacities, gaussians.scale) if len(gaussians) else None
+
+    def evaluate(poses: np.ndarray) -> list[ViewEffect]:
+        return render_effects(gaussians, poses, camera, d_th, spec.sensor_range, blocks)
+
     result = beam_search(
-        space, space.snap(view.current_pose), gaussians.novelty,
-        lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range, blocks),
-        checker, beam_width, horizon, frozenset(visited_keys(space, view.camera_poses)),
+        space, space.snap(view.current_pose), gaussians.novelty, evaluate, checker, beam_width, horizon,
+        frozenset(visited_keys(space, view.camera_poses)),
         params.discount if params.discount is not None else spec.params.discount,  # None: the session's
         stop=view.stop.status,
     )
@@ -190,23 +210,11 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
                   f"plan's {reference:.2f}: nothing novel left within reach")
     trap = find_trap(view, params, best.total, exits, one_step=greedy)
 
-    def translate_instead() -> PlanOutcome | None:  # every free move's view, then the best that translates
-        every = beam_search(space, space.snap(view.current_pose), gaussians.novelty,
-                            lambda poses: render_effects(gaussians, poses, camera, d_th, spec.sensor_range, blocks),
-                            checker, space.max_moves, 1, frozenset(visited_keys(space, view.camera_poses)))
-        move = best_translation(space, space.snap(view.current_pose), [b.states[-1] for b in every.beams],
-                                [b.total for b in every.beams])
-        if move is None:
-            return None
-        chosen = every.beams[move]
-        return plan_outcome(view, params, [space.pose(chosen.states[-1])], chosen.actions, chosen.gains, stats,
-                            status=PlanStatus.ESCAPE, reason=stall_reason(trap, chosen.actions[0]), beams=beams,
-                            first_plan_gain=first_plan_gain)
-
     if trap is not None:
         for way_out in trap_ways_out(trap):
             if way_out == "translate":
-                outcome = translate_instead()
+                outcome = translation_escape(view, params, gaussians.novelty, evaluate, checker, trap, stats,
+                                             first_plan_gain, beams)
             elif way_out == "new_position":
                 outcome = plan_new_position(view, params, checker, trap, stats, first_plan_gain)
             else:
