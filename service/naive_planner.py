@@ -108,6 +108,8 @@ def naive_plan(state, frames, params: PlanParams):
                 )
                 renders += 1
                 gain = float((depth_weight(out.depth, d_th, spec.sensor_range) * out.novelty).sum())
+                if space.state_key(nxt) in visited or any(space.state_key(nxt) == space.state_key(s) for s in beam.states):
+                    gain = 0.0  # seen from there before: nothing new
                 novelty = beam.novelty.clone()
                 novelty[out.seen_gaussian] = 0.0
                 children.append(NaiveBeam(beam.states + [nxt], beam.actions + [action], beam.gains + [gain],

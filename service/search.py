@@ -8,8 +8,12 @@ that reach it.
 
 As in the official code, a beam does not step onto a pose the robot has already been at while it
 has another free move: receding-horizon replanning otherwise dithers (go, replan, come back),
-since each new frame reshuffles the imagined gains. Poses imagined earlier in the same beam may be
-revisited; they just score little, their Gaussians being no longer novel for that beam.
+since each new frame reshuffles the imagined gains. A pose the robot has been at, or one earlier
+on the same beam, may still be stepped onto, but gains nothing there: a static scene seen again
+from the same pose shows nothing new. Its rendered gain would be the novel Gaussians it sees
+through others (transmittance <= 0.5, so never marked seen), which no frame can ever show: in a
+pocket of visited poses, beams of turns left and right scored ~8 per step that way, and magician
+turned in place for 50 steps (indoor_normal start 4).
 """
 
 from __future__ import annotations
@@ -124,7 +128,8 @@ def beam_search(
 ) -> SearchResult:
     """Keep the ``beam_width`` best partial trajectories by accumulated gain for ``horizon`` depths.
 
-    ``visited``: state keys of the poses the robot has been at (see :func:`expand`).
+    ``visited``: state keys of the poses the robot has been at (see :func:`expand`); they gain
+    nothing, nor does a pose earlier on the same beam.
     ``discount``: the gain of depth d counts ``discount ** (d - 1)`` times in a beam's total (the
     per-step ``gains`` stay undiscounted). A plain sum is symmetric under reordering the same views,
     so the first move, the only one executed, is nearly arbitrary among a plan's good views, and
@@ -155,8 +160,10 @@ def beam_search(
         cache.ensure([state for _, _, state in children])
         weight = discount ** (depth - 1)
         scored = []
+        on_path = [{space.state_key(s) for s in beam.states} for beam in beams]
         for order, (rank, action, state) in enumerate(children):
-            gain = cache[state].gain(beams[rank].novelty)
+            key = space.state_key(state)
+            gain = 0.0 if key in visited or key in on_path[rank] else cache[state].gain(beams[rank].novelty)
             scored.append((beams[rank].total + weight * gain, order, rank, action, state, gain))
         scored.sort(key=lambda c: (-c[0], c[1]))
         next_beams = []

@@ -53,9 +53,31 @@ def test_poses_the_robot_has_been_at_are_avoided_while_another_move_is_free():
     wall = CollisionChecker(np.array([[4.5, 0.5, 0.5]]), radius=0.3)  # x+ blocked: the visited pose is all there is
     result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, gains, []), wall, 2, 1, visited)
     assert result.best.actions == ["x-"]
+    assert result.best.gains == [0.0]  # and it shows nothing new there
     # Deeper in the search the rule holds per beam, for real visits only: x+ x- back to x=3 is allowed.
-    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, {4: 1.0, 3: 9.0}, []), None, 1, 2)
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), table_evaluator(LINE, {4: 1.0}, []), None, 1, 2,
+                         frozenset({LINE.state_key((5, 0, 0, 0, 0))}))
     assert result.best.actions == ["x+", "x-"]
+
+
+def test_a_pose_seen_before_gains_nothing_even_where_its_gaussians_stay_novel():
+    # Gaussians seen only through others (transmittance <= 0.5) are never marked seen, so without
+    # the rule x+ x- x+ would count x=4's 6 twice (12); with it, nothing beats 6 (x=1 pays 5, 2 steps out).
+    def evaluate(poses: np.ndarray) -> list[ViewEffect]:
+        out = []
+        for pose in poses:
+            ix = LINE.snap(pose)[0]
+            value = {4: 6.0, 1: 5.0}.get(ix, 0.0)
+            out.append(ViewEffect(torch.tensor([ix]), torch.tensor([value]), torch.zeros(0, dtype=torch.long)))
+        return out
+
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), evaluate, None, 10, 3)
+    assert result.best.actions[0] == "x+" and result.best.total == pytest.approx(6.0)
+    assert max(b.total for b in result.beams) == pytest.approx(6.0)
+    visited = frozenset({LINE.state_key((4, 0, 0, 0, 0))})  # the robot was at x=4: nothing new there either
+    wall = CollisionChecker(np.array([[2.5, 0.5, 0.5]]), radius=0.3)  # x- blocked: x+ is all there is
+    result = beam_search(LINE, (3, 0, 0, 0, 0), novelty(), evaluate, wall, 10, 1, visited)
+    assert result.best.actions == ["x+"] and result.best.gains == [0.0]
 
 
 def test_a_discount_takes_a_view_now_over_a_slightly_better_one_later():
