@@ -27,8 +27,7 @@ from .render import PLANNING_RENDER, GaussianBlocks, gaussian_blocks, render_bat
 from .plan_reply import plan_outcome, visited_keys
 from .search import beam_search
 from .session_view import PlanOutcome, SessionView
-from .traps import (best_translation, find_trap, plan_escape, plan_new_position, root_exits, root_translations,
-                    stall_reason, trap_ways_out)
+from .traps import best_translation, escape_trap, find_trap, root_exits, root_translations, stall_reason
 
 def render_effects(
     gaussians: ImaginedGaussians, poses: np.ndarray, intrinsics: Intrinsics, d_th: float, max_range: float,
@@ -211,16 +210,13 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
     trap = find_trap(view, params, best.total, exits, one_step=greedy)
 
     if trap is not None:
-        for way_out in trap_ways_out(trap):
-            if way_out == "translate":
-                outcome = translation_escape(view, params, gaussians.novelty, evaluate, checker, trap, stats,
-                                             first_plan_gain, beams)
-            elif way_out == "new_position":
-                outcome = plan_new_position(view, params, checker, trap, stats, first_plan_gain)
-            else:
-                outcome = plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams)
-            if outcome is not None:
-                return outcome
+        outcome = escape_trap(
+            view, params, trap, checker, lambda: collision_checker(view),
+            lambda: translation_escape(view, params, gaussians.novelty, evaluate, checker, trap, stats, first_plan_gain,
+                                       beams),
+            stats, first_plan_gain, return_beams)
+        if outcome is not None:
+            return outcome
         reason += f" ({trap.reason}, but no reachable pose that sees unexplored space is worth an escape)"
     return plan_outcome(view, params, poses, best.actions, best.gains, stats, status=status, reason=reason, beams=beams,
                         first_plan_gain=first_plan_gain)

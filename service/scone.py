@@ -43,8 +43,7 @@ from .pipeline import collision_checker
 from .plan_reply import plan_outcome, visited_keys
 from .proxies import ProxyPoints
 from .session_view import PlanOutcome, SessionView
-from .traps import (best_translation, find_trap, plan_escape, plan_new_position, root_exits, stall_reason,
-                    trap_ways_out)
+from .traps import best_translation, escape_trap, find_trap, root_exits, stall_reason
 
 SAMPLES_PER_VIEW = 512
 """Monte-Carlo samples per candidate view (SCONE samples a few thousand points per view on a GPU)."""
@@ -174,18 +173,19 @@ def plan_scone(view: SessionView, params: PlanParams, return_beams: bool = False
         reason = (f"best visibility gain {gains[best]:.2f} is below {params.explored_fraction:g} x the first plan's "
                   f"{reference:.2f}: nothing novel left within reach")
     trap = find_trap(view, params, gains[best], exits, nothing=NOTHING_TO_SEE, one_step=True)
-    for way_out in trap_ways_out(trap) if trap is not None else ():
-        if way_out == "translate":
+    if trap is not None:
+        def translate() -> PlanOutcome | None:
             move = best_translation(space, root, [state for _, state in moves], gains)
-            if move is not None:
-                return plan_outcome(view, params, [space.pose(moves[move][1])], [moves[move][0]], [gains[move]],
-                                    stats, status=PlanStatus.ESCAPE, reason=stall_reason(trap, moves[move][0]),
-                                    beams=beams, rng_state=drawn, first_plan_gain=first_plan_gain)
-        else:
-            escape = (plan_new_position(view, params, checker, trap, stats, first_plan_gain) if way_out == "new_position"
-                      else plan_escape(view, params, checker, trap, stats, first_plan_gain, return_beams))
-            if escape is not None:  # the escape path is the frontier's; the draws still happened
-                return replace(escape, update=replace(escape.update, rng_state=drawn))
+            if move is None:
+                return None
+            return plan_outcome(view, params, [space.pose(moves[move][1])], [moves[move][0]], [gains[move]], stats,
+                                status=PlanStatus.ESCAPE, reason=stall_reason(trap, moves[move][0]), beams=beams,
+                                first_plan_gain=first_plan_gain)
+
+        escape = escape_trap(view, params, trap, checker, lambda: collision_checker(view), translate, stats,
+                             first_plan_gain, return_beams)
+        if escape is not None:  # the frontier's path or the best move that translates; the draws still happened
+            return replace(escape, update=replace(escape.update, rng_state=drawn))
     if trap is not None:
         reason += f" ({trap.reason}, but no reachable pose that sees unexplored space is worth an escape)"
     return plan_outcome(view, params, poses, actions, step_gains, stats, status=status, reason=reason, beams=beams,

@@ -24,7 +24,7 @@ from .pipeline import collision_checker, plan_beam_search, root_exits
 from .plan_reply import plan_outcome, visited_keys
 from .scone import plan_scone
 from .session_view import PlanOutcome, SessionView, Strategy
-from .traps import find_trap, plan_escape, plan_new_position, trap_ways_out
+from .traps import escape_trap, find_trap
 
 
 def plan_random(view: SessionView, params: PlanParams, return_beams: bool = False) -> PlanOutcome:
@@ -75,18 +75,20 @@ def plan_random(view: SessionView, params: PlanParams, return_beams: bool = Fals
                             reason=exits.blocked_reason(view.collision_radius, rotations=True), rng_state=drawn)
     # No gain model, so only the map's growth can tell it is walking in circles (a one-step strategy).
     trap = find_trap(view, params, math.inf, exits, one_step=True)
-    for way_out in trap_ways_out(trap) if trap is not None else ():
-        if way_out == "translate" and first_moves:
+    if trap is not None:
+        def translate() -> PlanOutcome | None:
+            if not first_moves:
+                return None
             action, node = first_moves[int(rng.integers(len(first_moves)))]
             return plan_outcome(view, params, [space.pose(node)], [action], [0.0], stats, status=PlanStatus.ESCAPE,
                                 reason=f"escape: {trap.reason}; a random move that translates ({action}) instead",
                                 rng_state=rng.bit_generator.state)
-        if way_out == "translate":
-            continue
-        escape = (plan_new_position(view, params, checker, trap, stats, None) if way_out == "new_position"
-                  else plan_escape(view, params, checker, trap, stats, None, return_beams))
-        if escape is not None:  # the escape path is the frontier's; the draws still happened
-            return replace(escape, update=replace(escape.update, rng_state=drawn))
+
+        # Its checker is the map's already: no second round past an imagined surface.
+        escape = escape_trap(view, params, trap, checker, None, translate, stats, None, return_beams)
+        if escape is not None:
+            return escape if escape.update.rng_state is not None else replace(
+                escape, update=replace(escape.update, rng_state=drawn))  # the frontier's path; the draws happened
     return plan_outcome(view, params, poses, actions, gains, stats, beams=beams, rng_state=drawn)
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
@@ -141,10 +142,11 @@ def find_trap(view: SessionView, params: PlanParams, best_total: float, exits: E
 
 
 def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker, trap: Trap, stats: PlanStats,
-                first_plan_gain: float | None, return_beams: bool) -> PlanOutcome | None:
+                first_plan_gain: float | None, return_beams: bool, past_imagined: bool = False) -> PlanOutcome | None:
     """The frontier path to the nearest reachable pose that sees unexplored space (at a position
     never visited, if ``trap.must_move``), as an ``escape`` plan whose moves are all to be executed
-    (up to the horizon; gains 0: the path is not scored); ``None`` if there is none."""
+    (up to the horizon; gains 0: the path is not scored); ``None`` if there is none.
+    ``past_imagined``: ``checker`` is the map's alone (see :func:`escape_trap`)."""
     t0 = time.perf_counter()
     space = view.spec.action_space
     avoid = frozenset(space.position_key(space.snap(pose)) for pose in view.camera_poses) if trap.must_move else frozenset()
@@ -165,7 +167,8 @@ def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker
                                      "stage_times_s": {**stats.stage_times_s, "escape": elapsed}})
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
     where = "at a position not visited yet " if avoid else ""
-    reason = (f"escape: {trap.reason}; heading for the nearest reachable pose {where}that sees unexplored space, "
+    past = "no way out of the imagined surface; " if past_imagined else ""
+    reason = (f"escape: {trap.reason}; {past}heading for the nearest reachable pose {where}that sees unexplored space, "
               f"{n_moves} moves away ({n_frontier} frontier points)")
     # The robot goes there before it asks again (up to the horizon). Escaping one move at a time, a
     # wheeled robot turned left and right between two frontier poses at equal distance for 50 steps
@@ -195,33 +198,71 @@ def trap_ways_out(trap: Trap) -> tuple[str, ...]:
     one-step strategy translates first; a robot that has only turned takes the frontier path, else
     translates, else goes to the nearest new position (with no frontier pose at a new position in
     reach, magician turned left and right for 45 steps on indoor_normal start 4, saying 'ok'); one
-    with nothing to gain needs the frontier."""
+    with nothing to gain takes the frontier path, else goes to the nearest new position."""
     if trap.stalled:
         return "translate", "frontier"
-    return ("frontier", "translate", "new_position") if trap.must_move else ("frontier",)
+    return ("frontier", "translate", "new_position") if trap.must_move else ("frontier", "new_position")
+
+
+def escape_trap(view: SessionView, params: PlanParams, trap: Trap, checker: CollisionChecker,
+                map_only: Callable[[], CollisionChecker] | None, translate: Callable[[], PlanOutcome | None],
+                stats: PlanStats, first_plan_gain: float | None, return_beams: bool) -> PlanOutcome | None:
+    """The first of :func:`trap_ways_out` that leads somewhere, or ``None``: the frontier path and the
+    nearest new position under ``checker``, the strategy's own ``translate``, then (``map_only``, the
+    observed map's checker without Imagined Gaussians) the frontier path and the new position again
+    past the imagined surface. That surface can close a pocket the map leaves open: on indoor_normal
+    start 4, magician was shut in three positions whose ways out were all free on the true mesh and
+    all through Gaussians of opacity >= 0.7, and it turned in place for 50 steps. The robot's safety
+    layer refuses a move into what the map missed, and the refusal then blocks it."""
+    ways = trap_ways_out(trap)
+    rounds = [(checker, False)] + ([(map_only, True)] if map_only is not None else [])
+    for chosen, past_imagined in rounds:
+        if past_imagined:
+            chosen = chosen()
+        for way_out in ways:
+            if way_out == "translate":
+                outcome = None if past_imagined else translate()
+            elif way_out == "new_position":
+                outcome = plan_new_position(view, params, chosen, trap, stats, first_plan_gain, past_imagined)
+            else:
+                outcome = plan_escape(view, params, chosen, trap, stats, first_plan_gain, return_beams, past_imagined)
+            if outcome is not None:
+                return outcome
+    return None
 
 
 def plan_new_position(view: SessionView, params: PlanParams, checker: CollisionChecker, trap: Trap, stats: PlanStats,
-                      first_plan_gain: float | None) -> PlanOutcome | None:
+                      first_plan_gain: float | None, past_imagined: bool = False) -> PlanOutcome | None:
     """The shortest free path (turns included) to a position the robot has never been at, as an
     ``escape`` plan executed whole (up to the horizon), or ``None``: the way out when no move from
     the current heading translates (magician on indoor_normal start 4 turned left and right where
-    only a half turn led on, and the free translations of :func:`root_exits` need turns first)."""
+    only a half turn led on, and the free translations of :func:`root_exits` need turns first).
+    ``past_imagined``: ``checker`` is the map's alone (see :func:`escape_trap`)."""
     space = view.spec.action_space
     root = space.snap(view.current_pose)
     been = {space.position_key(space.snap(pose)) for pose in view.camera_poses}
+    path = nearest_new_position(space, root, been, checker)
+    if path is None:
+        return None
+    states, actions = path
+    n_moves = len(actions)
+    states, actions = states[: params.horizon], actions[: params.horizon]
+    reason = (f"escape: {trap.reason}; {'no way out of the imagined surface; ' if past_imagined else ''}"
+              f"no move from this heading translates: heading for the nearest position not visited yet, "
+              f"{n_moves} moves away")
+    return plan_outcome(view, params.merged(execute_steps=len(actions)), [space.pose(s) for s in states],
+                        actions, [0.0] * len(actions), stats, status=PlanStatus.ESCAPE, reason=reason,
+                        first_plan_gain=first_plan_gain)
+
+
+def nearest_new_position(space, root, been: set, checker: CollisionChecker) -> tuple[list, list[str]] | None:
+    """(states, actions) of the shortest path ``checker`` lets through (breadth first, turns
+    included) from ``root`` to a position key not in ``been``, or ``None`` if none is in reach."""
     parents: dict = {space.state_key(root): None}
     layer, free_cache = [root], {}
     while layer and len(parents) < MAX_BFS_STATES:
         layer, keys, _ = expand_layer(space, layer, parents, free_cache, checker)
         goal = next((key for key, state in zip(keys, layer) if space.position_key(state) not in been), None)
         if goal is not None:
-            states, actions = path_to(parents, goal)
-            n_moves = len(actions)
-            states, actions = states[: params.horizon], actions[: params.horizon]
-            reason = (f"escape: {trap.reason}; no move from this heading translates: heading for the nearest "
-                      f"position not visited yet, {n_moves} moves away")
-            return plan_outcome(view, params.merged(execute_steps=len(actions)), [space.pose(s) for s in states],
-                                actions, [0.0] * len(actions), stats, status=PlanStatus.ESCAPE, reason=reason,
-                                first_plan_gain=first_plan_gain)
+            return path_to(parents, goal)
     return None
