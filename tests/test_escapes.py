@@ -12,7 +12,9 @@ import pytest
 
 from magician.schemas import Box, DroneGridSpace, MoveReport, PlanStats, PlanStatus
 from magician.service.pipeline import root_exits
-from magician.service.traps import Trap, find_trap, plan_escape, plan_new_position
+from magician.service.collision import CollisionChecker
+from magician.service.pipeline import collision_checker
+from magician.service.traps import Trap, escape_trap, find_trap, plan_escape, plan_new_position
 from magician.simulator.episode import EpisodeConfig, _EpisodeLoop
 from magician.simulator.metrics import CoverageTracker
 from magician.simulator.pose_noise import PoseNoise
@@ -143,6 +145,36 @@ def test_the_last_way_out_is_the_nearest_position_never_visited(neighbours_visit
     assert len(plan.actions) == plan.execute_steps == 2
     been = {tuple(np.round(p[:3, 3], 6)) for p in state.camera_poses}
     assert tuple(np.round(plan.poses[0][:3, 3], 6)) in been and tuple(np.round(plan.poses[-1][:3, 3], 6)) not in been
+
+
+@pytest.mark.parametrize("must_move", [True, False])
+def test_an_imagined_surface_that_closes_every_way_out_is_crossed_on_the_map(neighbours_visited, must_move):
+    """magician on indoor_normal start 4 was shut in three positions by Gaussians of opacity >= 0.7
+    (every way out free on the true mesh) and turned in place for 50 steps. When no way out passes
+    the plan's checker, the frontier path and the nearest new position are tried again on the
+    observed map alone (a strategy without Imagined Gaussians has no second round)."""
+    state = neighbours_visited
+    view = state.view()
+    space = state.spec.action_space
+    here = view.current_pose[:3, 3]
+    ends = np.array([space.camera_centre(s) for _, s in space.neighbours(space.snap(view.current_pose))])
+    cage = CollisionChecker((here + ends) / 2.0, state.collision_radius)  # imagined points on every move
+    assert not cage.segments_free(np.repeat(here[None], len(ends), 0), ends).any()
+    trap = Trap("a test", must_move)
+    stats = PlanStats(time_s=0.0)
+    tried = []
+
+    def translate():
+        tried.append(True)
+        return None
+
+    args = (stats, None, False)
+    assert escape_trap(view, state.spec.params, trap, cage, None, translate, *args) is None
+    assert tried == ([True] if must_move else [])
+    plan = escape_trap(view, state.spec.params, trap, cage, lambda: collision_checker(view), translate, *args).result
+    assert plan.status is PlanStatus.ESCAPE and "no way out of the imagined surface" in plan.reason, plan.reason
+    assert not cage.segments_free(here[None], plan.poses[0][None, :3, 3])[0]  # its first move crosses the cage
+    assert plan.execute_steps == len(plan.actions)
 
 
 def test_an_escape_is_executed_whole(neighbours_visited):
