@@ -14,6 +14,11 @@ instead was worse (on indoor_simple, scone's frontier poses showed nothing for 2
 "nothing reachable sees unexplored space" came while its own moves still found new rooms). A
 look-ahead strategy may cross explored space for several frames on its way to a view it expects
 to pay; its horizon's gain is what the trap test judges.
+
+Every strategy tries its ways out through :func:`escape_trap`: first under the plan's own collision
+checker, then, if none leads anywhere, the frontier path and the nearest new position again with
+the observed map alone as obstacles (the Imagined Gaussians can close a pocket the true mesh leaves
+open; the robot's safety layer refuses what the map missed).
 """
 
 from __future__ import annotations
@@ -150,7 +155,6 @@ def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker
     t0 = time.perf_counter()
     space = view.spec.action_space
     avoid = frozenset(space.position_key(space.snap(pose)) for pose in view.camera_poses) if trap.must_move else frozenset()
-
     status, states, actions, n_frontier = frontier_path(
         space, space.snap(view.current_pose), view.proxies, checker, view.spec.planning_camera,
         frontier_reach(space, view.spec.sensor_range), visited_keys(space, view.camera_poses),
