@@ -40,6 +40,9 @@ TRAP_GAIN_FRACTION = 1e-3
 """A best accumulated gain below this fraction of one fully novel planning frame (its pixel count)
 is nothing to gain over the horizon: with free translations, that is a trap, not exploration."""
 
+PAST_IMAGINED = "no way out of the imagined surface; "
+"""What an escape's reason says when only the observed map's checker let it through (:func:`escape_trap`)."""
+
 STALL_GROWTH_FRACTION = 5e-3
 """A frame that adds fewer new map points than this fraction of its points within the bounds added
 (almost) nothing: on indoor_hard, frames with no ground-truth gain added at most 0.6 % (depth
@@ -171,7 +174,7 @@ def plan_escape(view: SessionView, params: PlanParams, checker: CollisionChecker
                                      "stage_times_s": {**stats.stage_times_s, "escape": elapsed}})
     beams = [Beam(poses=np.stack(poses), actions=actions, gain=0.0)] if return_beams else None
     where = "at a position not visited yet " if avoid else ""
-    past = "no way out of the imagined surface; " if past_imagined else ""
+    past = PAST_IMAGINED if past_imagined else ""
     reason = (f"escape: {trap.reason}; {past}heading for the nearest reachable pose {where}that sees unexplored space, "
               f"{n_moves} moves away ({n_frontier} frontier points)")
     # The robot goes there before it asks again (up to the horizon). Escaping one move at a time, a
@@ -251,7 +254,7 @@ def plan_new_position(view: SessionView, params: PlanParams, checker: CollisionC
     states, actions = path
     n_moves = len(actions)
     states, actions = states[: params.horizon], actions[: params.horizon]
-    reason = (f"escape: {trap.reason}; {'no way out of the imagined surface; ' if past_imagined else ''}"
+    reason = (f"escape: {trap.reason}; {PAST_IMAGINED if past_imagined else ''}"
               f"no move from this heading translates: heading for the nearest position not visited yet, "
               f"{n_moves} moves away")
     return plan_outcome(view, params.merged(execute_steps=len(actions)), [space.pose(s) for s in states],
