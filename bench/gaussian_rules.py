@@ -17,7 +17,10 @@ Variants:
 - ``keep_hidden``: the hidden ones kept, so a volume's inside stops the rays that cross its skin;
 - ``occlude_hidden``: kept, but worth nothing (novelty 0): no view can ever see them;
 - ``opaque``: every Gaussian rendered with opacity 0.99 (the collision checker keeps the model's);
-- ``opaque_weighted``: opaque, and a Gaussian's novelty is its occupancy (the chance it is there).
+- ``opaque_weighted``: opaque, and a Gaussian's novelty is its occupancy (the chance it is there);
+- ``geometric_near``: not a rendering rule but a hybrid occupancy: the geometric model's thin shell
+  wherever it reaches (within three shell thicknesses of an observed surface), the model's own
+  prediction deeper in the occluded space.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ import torch  # noqa: E402
 from magician.schemas import ObserveRequest, PlannerOptions, depth_to_points  # noqa: E402
 from magician.service import pipeline  # noqa: E402
 from magician.service.gaussians import build_gaussians, hidden_inside  # noqa: E402
-from magician.service.occupancy import create_occupancy  # noqa: E402
+from magician.service.occupancy import GeometricOccupancy, create_occupancy  # noqa: E402
 from magician.service.session_state import SessionState  # noqa: E402
 from magician.service.strategies import STRATEGIES  # noqa: E402
 from magician.simulator.episode import EpisodeConfig, session_spec_for  # noqa: E402
@@ -50,7 +53,7 @@ from magician.simulator.scenes import load_scene  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paired_comparison import summary  # noqa: E402
 
-VARIANTS = ("shipped", "keep_hidden", "occlude_hidden", "opaque", "opaque_weighted")
+VARIANTS = ("shipped", "keep_hidden", "occlude_hidden", "opaque", "opaque_weighted", "geometric_near")
 _render_effects = pipeline.render_effects
 
 
@@ -58,6 +61,10 @@ def use_variant(variant: str) -> None:
     """Swap the pipeline's Gaussian construction and rendering for ``variant``'s (this process only)."""
 
     def build(proxies, occupancy, scale_factor=0.5, drop_hidden=False):
+        if variant == "geometric_near":
+            shell = GeometricOccupancy()
+            near = proxies.surface_distance <= 3.0 * shell.thickness_factor * proxies.spacing
+            occupancy = torch.where(near, shell.predict(proxies), occupancy)
         if variant not in ("keep_hidden", "occlude_hidden") or not drop_hidden:
             return build_gaussians(proxies, occupancy, scale_factor, drop_hidden)
         gaussians = build_gaussians(proxies, occupancy, scale_factor, drop_hidden=False)
