@@ -51,6 +51,15 @@ class OracleOccupancy:
         profile = 0.5 + (shell.max_occupancy - 0.5) * torch.exp(-0.5 * (d / thickness) ** 2)
         self.prior = torch.where(d > 3.0 * thickness, torch.zeros_like(profile), profile)
 
+    name = "oracle"
+    drops_hidden = False  # a thin shell, as the geometric model's
+
+    def observe(self, proxies: ProxyPoints, frame) -> None:
+        """Nothing to learn from a frame: carving is read from the proxies at every prediction."""
+
+    def reset(self) -> None:
+        """No per-session state."""
+
     def predict(self, proxies: ProxyPoints) -> torch.Tensor:
         return torch.where(proxies.carved, torch.zeros_like(self.prior), self.prior)
 
