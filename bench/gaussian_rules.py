@@ -29,7 +29,6 @@ import argparse
 import json
 import os
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -38,19 +37,15 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from magician.schemas import ObserveRequest, PlannerOptions, depth_to_points  # noqa: E402
+from magician.schemas import PlannerOptions  # noqa: E402
 from magician.service import pipeline  # noqa: E402
 from magician.service.gaussians import build_gaussians, hidden_inside  # noqa: E402
-from magician.service.occupancy import GeometricOccupancy, create_occupancy  # noqa: E402
-from magician.service.session_state import SessionState  # noqa: E402
-from magician.service.strategies import STRATEGIES  # noqa: E402
-from magician.simulator.episode import EpisodeConfig, session_spec_for  # noqa: E402
+from magician.service.occupancy import PRIOR_OCCUPANCY, GeometricOccupancy, create_occupancy  # noqa: E402
 from magician.simulator.ground_truth import visible_surface  # noqa: E402
-from magician.simulator.metrics import CoverageTracker, auc  # noqa: E402
-from magician.simulator.rig import simulator_for  # noqa: E402
 from magician.simulator.scenes import load_scene  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from imagination_oracle import closed_loop  # noqa: E402
 from paired_comparison import summary  # noqa: E402
 
 VARIANTS = ("shipped", "keep_hidden", "occlude_hidden", "opaque", "opaque_weighted", "geometric_near")
@@ -62,14 +57,13 @@ def use_variant(variant: str) -> None:
 
     def build(proxies, occupancy, scale_factor=0.5, drop_hidden=False):
         if variant == "geometric_near":
-            shell = GeometricOccupancy()
-            near = proxies.surface_distance <= 3.0 * shell.thickness_factor * proxies.spacing
-            occupancy = torch.where(near, shell.predict(proxies), occupancy)
+            shell = GeometricOccupancy().predict(proxies)  # the prior 0.5 exactly where its shell ends
+            occupancy = torch.where(shell != PRIOR_OCCUPANCY, shell, occupancy)
         if variant not in ("keep_hidden", "occlude_hidden") or not drop_hidden:
             return build_gaussians(proxies, occupancy, scale_factor, drop_hidden)
         gaussians = build_gaussians(proxies, occupancy, scale_factor, drop_hidden=False)
         if variant == "occlude_hidden":
-            hidden = hidden_inside(occupancy > 0.5, proxies.lattice_shape)[gaussians.proxy_index]
+            hidden = hidden_inside(occupancy > PRIOR_OCCUPANCY, proxies.lattice_shape)[gaussians.proxy_index]
             gaussians = replace(gaussians, novelty=torch.where(hidden, torch.zeros_like(gaussians.novelty),
                                                                gaussians.novelty))
         return gaussians
@@ -83,26 +77,6 @@ def use_variant(variant: str) -> None:
 
     pipeline.build_gaussians = build
     pipeline.render_effects = render
-
-
-def run(scene, gt, strategy: str, start: int, steps: int, occupancy: str) -> dict:
-    rig = simulator_for(scene)
-    spec = session_spec_for(scene, EpisodeConfig(strategy=strategy, start=start), rig.sensor)
-    state = SessionState("ablation", spec, torch.device("cpu"), STRATEGIES[spec.strategy],
-                         occupancy=create_occupancy(PlannerOptions(occupancy=occupancy)))
-    tracker = CoverageTracker(gt, scene.spec.coverage_epsilon)
-    pose = scene.spec.start_pose(start)
-    coverage, t0 = [], time.perf_counter()
-    for step in range(steps + 1):
-        depth = rig.sensor.render(pose)
-        state.integrate(ObserveRequest(seq=step, depth=depth, pose=pose))
-        coverage.append(tracker.update(depth_to_points(depth, rig.sensor.intrinsics, pose, scene.spec.sensor_range)))
-        if step == steps:
-            break
-        plan = state.plan(spec.params)
-        if plan.actions and rig.robot.try_move(pose, plan.poses[0]):
-            pose = plan.poses[0]
-    return {"auc": auc(coverage), "final": coverage[-1], "wall_s": time.perf_counter() - t0}
 
 
 def main(argv=None) -> int:
@@ -130,7 +104,9 @@ def main(argv=None) -> int:
                            "occupancy": args.occupancy, "steps": args.steps}
                     if key(row) in done:
                         continue
-                    row.update(run(scene, gt, strategy, start, args.steps, args.occupancy))
+                    result = closed_loop(scene, gt, strategy, start, args.steps,
+                                         lambda _: create_occupancy(PlannerOptions(occupancy=args.occupancy)))
+                    row.update(auc=result["auc"], final=result["final"], wall_s=result["wall_s"])
                     rows.append(row)
                     with out.open("a") as f:
                         f.write(json.dumps(row) + "\n")

@@ -64,13 +64,15 @@ class OracleOccupancy:
         return torch.where(proxies.carved, torch.zeros_like(self.prior), self.prior)
 
 
-def run(scene, gt, strategy: str, start: int, steps: int, oracle: bool) -> dict:
+def closed_loop(scene, gt, strategy: str, start: int, steps: int, occupancy_for=None) -> dict:
+    """One in-process episode (no Zenoh): {"auc", "final", "wall_s", "coverage"}. ``occupancy_for``:
+    proxies -> the session's occupancy model (default: the session's own, geometric)."""
     rig = simulator_for(scene)
     sensor, robot = rig.sensor, rig.robot
     spec = session_spec_for(scene, EpisodeConfig(strategy=strategy, start=start), sensor)
-    state = SessionState("oracle", spec, torch.device("cpu"), STRATEGIES[spec.strategy])
-    if oracle:
-        state.occupancy = OracleOccupancy(scene.mesh, state.proxies, GeometricOccupancy())
+    state = SessionState("in-process", spec, torch.device("cpu"), STRATEGIES[spec.strategy])
+    if occupancy_for is not None:
+        state.occupancy = occupancy_for(state.proxies)
     tracker = CoverageTracker(gt, scene.spec.coverage_epsilon)
     pose = scene.spec.start_pose(start)
     coverage, t0 = [], time.perf_counter()
@@ -83,8 +85,13 @@ def run(scene, gt, strategy: str, start: int, steps: int, oracle: bool) -> dict:
         plan = state.plan(spec.params)
         if plan.actions and robot.try_move(pose, plan.poses[0]):
             pose = plan.poses[0]
+    return {"auc": auc(coverage), "final": coverage[-1], "wall_s": time.perf_counter() - t0, "coverage": coverage}
+
+
+def run(scene, gt, strategy: str, start: int, steps: int, oracle: bool) -> dict:
+    occupancy_for = (lambda proxies: OracleOccupancy(scene.mesh, proxies, GeometricOccupancy())) if oracle else None
     return {"strategy": strategy, "occupancy": "oracle" if oracle else "geometric", "start": start,
-            "auc": auc(coverage), "final": coverage[-1], "wall_s": time.perf_counter() - t0, "coverage": coverage}
+            **closed_loop(scene, gt, strategy, start, steps, occupancy_for)}
 
 
 def main(argv=None) -> int:
