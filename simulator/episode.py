@@ -46,6 +46,7 @@ class EpisodeConfig:
     planning_scale: Optional[float] = None  # planning resolution relative to the sensor's (default 1/8)
     proxy_density: Optional[float] = None  # proxy points relative to the planner's default
     occupancy: Optional[str] = None  # the planner's occupancy model (default: its own, 'geometric')
+    occupancy_weights: Optional[str] = None  # a learned model's weights by name (default: the shipped ones)
     discount: Optional[float] = None  # gamma of the accumulated gain (default: the planner's)
     pose_noise_m: float = 0.0  # sigma of the translation noise on the poses the planner receives, metres per axis
     pose_noise_deg: float = 0.0  # sigma of the rotation noise (random axis) on those poses, degrees
@@ -121,7 +122,8 @@ def session_spec_for(scene: Scene, config: EpisodeConfig, sensor: DepthSensor) -
         seed=config.seed,
         planning_intrinsics=None if config.planning_scale is None else sensor.intrinsics.scaled(config.planning_scale),
         planner=PlannerOptions(proxy_density=config.proxy_density or 1.0,
-                               **({"occupancy": config.occupancy} if config.occupancy else {})),
+                               **({"occupancy": config.occupancy} if config.occupancy else {}),
+                               **({"occupancy_weights": config.occupancy_weights} if config.occupancy_weights else {})),
         label=f"{scene.name} start {config.start} {config.strategy}",
     )
 

@@ -7,6 +7,7 @@ with the bench process and other jobs, two torch threads made plans about 30x sl
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -336,6 +337,17 @@ def test_a_planar_run_is_keyed_with_its_discount_and_its_cylinder_body():
         Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings()).key(scene)
     legacy = json.loads(Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings(discount=0.7)).key(scene))[-1]
     assert "discount" not in legacy
+
+
+def test_weights_of_the_learned_model_are_a_setting_of_their_own_and_only_for_it():
+    learned = QUICK.planner.replace(occupancy="learned")
+    runs = plan_runs(dataclasses.replace(QUICK, planner=learned), seed=0, sweeps={"occupancy_weights": ["mine"]})
+    extra = [r for r in runs if r.sweep]
+    assert extra and all(r.settings.occupancy_weights == "mine" and r.settings.occupancy == "learned" for r in extra)
+    assert "occupancy_weights" not in learned.as_dict()  # rows recorded before the setting keep their keys
+    assert learned.replace(occupancy_weights="mine").as_dict()["occupancy_weights"] == "mine"
+    with pytest.raises(BenchConfigError, match="'learned' model only"):
+        PlannerSettings(occupancy_weights="mine")
 
 
 @pytest.mark.parametrize("text", ["horizon", "depth=3", "horizon=ten", "proxy_density="])

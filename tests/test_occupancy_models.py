@@ -68,7 +68,7 @@ def seen_block() -> ProxyPoints:
 def tiny_weights(path, version_offset: int = 0):
     torch.manual_seed(0)
     net = OccupancyUNet(len(CHANNELS), (4, 8, 8))
-    save_weights(path, net, temperature=1.0, predict_unseen=False)
+    save_weights(path, net, temperature=1.0)
     if version_offset:
         payload = torch.load(path, weights_only=True)
         payload["metadata"]["feature_version"] += version_offset
@@ -227,3 +227,57 @@ def test_shipped_weights_beat_the_geometric_model_on_a_fixed_held_out_snapshot_s
     print(f"occluded AUROC: learned {learned['auroc']:.3f}, geometric {geometric['auroc']:.3f}")
     assert learned["n"] > 500
     assert learned["auroc"] >= AUROC_FLOOR and learned["auroc"] > geometric["auroc"]
+
+
+def test_unseen_reach_predicts_never_seen_points_near_seen_ones_and_only_those(tmp_path, seen_block):
+    from magician.service.occupancy.base import near_seen, predicted
+
+    torch.manual_seed(0)
+    path = tmp_path / "reach.pt"
+    save_weights(path, OccupancyUNet(len(CHANNELS), (4, 8, 8)), temperature=1.0, unseen_reach=2)
+    weights = load_weights(path)
+    assert weights.unseen_reach == 2 and weights.metadata["predict_unseen"] is True
+    occupancy = LearnedOccupancy(weights).predict(seen_block)
+    near = near_seen(seen_block, 2) & ~seen_block.carved
+    far = (seen_block.n_in_frustum == 0) & ~seen_block.carved & ~near
+    assert bool(near.any()) and bool(far.any())
+    assert bool((occupancy[far] == 0.5).all())
+    assert float((occupancy[near] != 0.5).float().mean()) > 0.99  # the network's, not the prior
+    assert bool((occupancy[seen_block.carved] == 0).all())
+    # Within reach means within 2 cells of a seen cell along every axis of the lattice.
+    seen = (seen_block.n_in_frustum > 0).reshape(seen_block.lattice_shape)
+    i, j, k = (int(v) for v in np.argwhere(near.reshape(seen_block.lattice_shape).numpy())[0])
+    assert bool(seen[max(i - 2, 0):i + 3, max(j - 2, 0):j + 3, max(k - 2, 0):k + 3].any())
+    assert torch.equal(predicted(seen_block, 2), (seen_block.n_in_frustum > 0) & ~seen_block.carved | near)
+    assert torch.equal(predicted(seen_block, 0), (seen_block.n_in_frustum > 0) & ~seen_block.carved)
+
+
+def test_sheet_labels_are_the_band_around_the_true_surface_without_the_inside():
+    from magician.training.dataset import snapshot_labels
+    from magician.training.scenes import labelled_scene
+    from magician.training.snapshots import start_pose_snapshots
+
+    snapshot = start_pose_snapshots(labelled_scene("castle", 1001), 0.25, 1001, counts=(1,))[0]
+    solid, sheet = snapshot_labels(snapshot, "solid"), snapshot_labels(snapshot, "sheet")
+    assert sheet.any() and not (sheet & ~solid).any()  # the band is part of the solid labels
+    assert (solid & ~sheet).any()  # the inside of thick walls and of the ground is not a sheet
+    with pytest.raises(ValueError, match="expected one of solid, sheet"):
+        snapshot_labels(snapshot, "hollow")
+
+
+def test_the_data_stage_writes_the_same_snapshots_in_two_worker_processes_as_in_one(tmp_path):
+    from magician.training.cli import EpisodePlan, generate
+    from magician.training.snapshots import load_snapshots
+
+    plans = [EpisodePlan("train", "statue", 1003, "random", 0.25, 0.4, 0.9, (0, 2)),
+             EpisodePlan("val", "castle", 1004, "frontier", 0.25, 1.0, 1.1, (0, 2))]
+    generate(plans, tmp_path / "one", progress=False)
+    generate(plans, tmp_path / "two", progress=False, jobs=2)
+    for plan in plans:
+        one = load_snapshots(tmp_path / "one" / plan.split / plan.filename)
+        two = load_snapshots(tmp_path / "two" / plan.split / plan.filename)
+        assert [s.meta["step"] for s in one] == [0, 2] == [s.meta["step"] for s in two]
+        for a, b in zip(one, two):
+            assert np.array_equal(a.labels, b.labels) and np.array_equal(a.true_distance, b.true_distance)
+            assert all(np.array_equal(a.state[k], b.state[k]) for k in a.state)
+        assert one[-1].state["n_in_frustum"].any()  # the episode observed something

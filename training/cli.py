@@ -71,32 +71,56 @@ def evaluation_plan() -> list[EpisodePlan]:
     return [EpisodePlan("eval", kind, 0, "greedy", 1.0, 0.0, 1.0, EVALUATION_STEPS) for kind in PROCEDURAL_SCENES]
 
 
-def generate(plans: Sequence[EpisodePlan], out: Path, progress: bool = True, shard: tuple[int, int] = (0, 1)) -> None:
-    """Run the episodes of ``plans`` not yet on disk; ``shard`` (i, n) takes every n-th from the i-th,
-    so n processes can share the work (each episode is one file, written atomically)."""
-    from tqdm import tqdm
+def run_plan(plan: EpisodePlan, out: Path) -> str:
+    """One episode into ``OUT/<split>/<file>`` (skipped when there); returns its scene kind."""
+    import torch
 
     from magician.simulator.ground_truth import visible_surface
 
     from .scenes import labelled_scene
     from .snapshots import run_episode, save_snapshots
 
+    torch.set_num_threads(1)
+    target = out / plan.split / plan.filename
+    if target.is_file():  # another process did it meanwhile
+        return plan.kind
+    target.parent.mkdir(parents=True, exist_ok=True)
+    labelled = labelled_scene(plan.kind, plan.seed, plan.yaw, plan.scale)
+    gt = visible_surface(labelled.scene, progress=False) if plan.split == "eval" else None  # for the gain ranking
+    snapshots = run_episode(labelled, plan.strategy, plan.density, plan.seed, steps=plan.steps, gt_points=gt)
+    for s in snapshots:
+        s.meta.update(yaw=plan.yaw, scale=plan.scale, split=plan.split)
+    save_snapshots(target, snapshots)
+    return plan.kind
+
+
+def generate(plans: Sequence[EpisodePlan], out: Path, progress: bool = True, shard: tuple[int, int] = (0, 1),
+             jobs: int = 1) -> None:
+    """Run the episodes of ``plans`` not yet on disk, in ``jobs`` worker processes (one torch
+    thread each); ``shard`` (i, n) takes every n-th from the i-th, so n separate commands can
+    share the work too (each episode is one file, written atomically)."""
+    from tqdm import tqdm
+
     index, count = shard
     todo = [p for k, p in enumerate(plans) if k % count == index and not (out / p.split / p.filename).is_file()]
     # One episode of every generator before the second of any: a run stopped early still covers them all.
     todo.sort(key=lambda p: p.seed % 100)
-    bar = tqdm(todo, desc="episodes", unit="episode", disable=not progress)
-    for plan in bar:
-        if (out / plan.split / plan.filename).is_file():  # another process did it meanwhile
-            continue
-        bar.set_postfix(scene=plan.kind, driver=plan.strategy)
-        (out / plan.split).mkdir(parents=True, exist_ok=True)
-        labelled = labelled_scene(plan.kind, plan.seed, plan.yaw, plan.scale)
-        gt = visible_surface(labelled.scene, progress=False) if plan.split == "eval" else None  # for the gain ranking
-        snapshots = run_episode(labelled, plan.strategy, plan.density, plan.seed, steps=plan.steps, gt_points=gt)
-        for s in snapshots:
-            s.meta.update(yaw=plan.yaw, scale=plan.scale, split=plan.split)
-        save_snapshots(out / plan.split / plan.filename, snapshots)
+    bar = tqdm(total=len(todo), desc="episodes", unit="episode", disable=not progress)
+    if jobs <= 1:
+        for plan in todo:
+            bar.set_postfix(scene=plan.kind, driver=plan.strategy)
+            run_plan(plan, out)
+            bar.update(1)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        # spawn, not fork: a forked child inherits torch's thread pools and Embree state mid-use.
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for done in as_completed([pool.submit(run_plan, plan, out) for plan in todo]):
+                bar.set_postfix(scene=done.result())
+                bar.update(1)
+    bar.close()
 
 
 def load_split(out: Path, split: str):
@@ -118,7 +142,8 @@ def stage_fit_shell(out: Path) -> dict:
     return result
 
 
-def stage_train(out: Path, steps: int, seed: int, progress: bool, crop: int = 24) -> Path:
+def stage_train(out: Path, steps: int, seed: int, progress: bool, crop: int = 24, target: str = "solid",
+                unseen_reach: int = 0) -> Path:
     import torch
 
     from .dataset import samples_of
@@ -126,15 +151,16 @@ def stage_train(out: Path, steps: int, seed: int, progress: bool, crop: int = 24
 
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    train = samples_of(load_split(out, "train"))
-    val = samples_of(load_split(out, "val"))
+    train = samples_of(load_split(out, "train"), target, unseen_reach)
+    val = samples_of(load_split(out, "val"), target, unseen_reach)
     config = TrainConfig(steps=steps, seed=seed, crop=crop)
     net, losses = train_network(train, config, checkpoint=out / "checkpoint.pt", progress=progress)
     temperature, bias = fit_temperature(net, val)
     path = out / "weights.pt"
     write_weights(path, net, temperature, bias, {
         "train_steps": steps, "crop": crop, "seed": seed, "train_samples": len(train), "val_samples": len(val),
-        "final_loss": float(np.mean(losses[-100:])), "lattice": "jittered proxy lattice, C order (x, y, z)"})
+        "final_loss": float(np.mean(losses[-100:])), "lattice": "jittered proxy lattice, C order (x, y, z)",
+        "target": target}, unseen_reach)
     print(f"trained {steps} steps in {time.perf_counter() - t0:.0f} s: loss {losses[0]:.3f} -> "
           f"{np.mean(losses[-100:]):.3f}; temperature {temperature:.3f}, bias {bias:.3f}; wrote {path}")
     return path
@@ -156,10 +182,10 @@ def evaluation_models(out: Path, weights: Path | None) -> dict:
     return models
 
 
-def stage_evaluate(out: Path, weights: Path | None) -> dict:
+def stage_evaluate(out: Path, weights: Path | None, target: str = "solid") -> dict:
     from .quality import quality_markdown, quality_table
 
-    table = quality_table(load_split(out, "eval"), evaluation_models(out, weights))
+    table = quality_table(load_split(out, "eval"), evaluation_models(out, weights), target)
     (out / "quality.json").write_text(json.dumps(table, indent=1))
     text = quality_markdown(table)
     (out / "quality.md").write_text(text + "\n")
@@ -220,6 +246,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=2500, help="optimiser steps (default 2500)")
     parser.add_argument("--crop", type=int, default=24, help="edge of the random training crops, cells (default 24)")
     parser.add_argument("--weights", type=Path, help="weights file to evaluate (default OUT/weights.pt)")
+    parser.add_argument("--target", choices=("solid", "sheet"), default="solid",
+                        help="train / evaluate: what counts as occupied: solid (inside the true solids or within "
+                        "0.87 spacings of their surface) or sheet (only that band around the surface) (default solid)")
+    parser.add_argument("--unseen-reach", type=int, default=0, metavar="CELLS",
+                        help="train: also predict never-seen points within CELLS lattice cells of a seen one "
+                        "(default 0: never-seen points keep the prior 0.5)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="data stage: worker processes, one torch thread each (default 1; 2 on two cores)")
     parser.add_argument("--shard", default="0/1", metavar="I/N",
                         help="data stage: run every N-th episode from the I-th, to share the work between N processes")
     parser.add_argument("--split", nargs="+", choices=("train", "val", "eval"), default=None,
@@ -238,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
         index, count = (int(v) for v in args.shard.split("/"))
         plans = training_plan(args.seed, args.episodes_per_kind, args.val_per_kind) + evaluation_plan()
         plans = [p for p in plans if args.split is None or p.split in args.split]
-        generate(plans, out, progress, shard=(index, count))
+        generate(plans, out, progress, shard=(index, count), jobs=args.jobs)
         times["data"] = time.perf_counter() - t0
     if args.stage in ("fit-shell", "all"):
         t = time.perf_counter()
@@ -246,11 +280,11 @@ def main(argv: list[str] | None = None) -> int:
         times["fit-shell"] = time.perf_counter() - t
     if args.stage in ("train", "all"):
         t = time.perf_counter()
-        stage_train(out, args.steps, args.seed, progress, args.crop)
+        stage_train(out, args.steps, args.seed, progress, args.crop, args.target, args.unseen_reach)
         times["train"] = time.perf_counter() - t
     if args.stage in ("evaluate", "all"):
         t = time.perf_counter()
-        stage_evaluate(out, args.weights)
+        stage_evaluate(out, args.weights, args.target)
         times["evaluate"] = time.perf_counter() - t
     if args.stage in ("rank", "all"):
         t = time.perf_counter()

@@ -9,7 +9,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from magician.service.occupancy.base import seen_uncarved
+from magician.service.occupancy.base import predicted
 from magician.service.occupancy.features import CHANNELS, point_features
 
 from .snapshots import Snapshot
@@ -27,12 +27,25 @@ class Sample:
     meta: dict
 
 
-def to_sample(snapshot: Snapshot) -> Sample:
+TARGETS = ("solid", "sheet")
+"""What a model learns to call occupied: ``solid``, the inside of the true solids plus the band
+around their surface (``Snapshot.labels``); ``sheet``, only that band (``Snapshot.sheet_labels``),
+the surface a view can see, as the oracle of ``bench/imagination_oracle.py`` imagines it."""
+
+
+def snapshot_labels(snapshot: Snapshot, target: str = "solid") -> np.ndarray:
+    if target not in TARGETS:
+        raise ValueError(f"unknown label target {target!r}; expected one of {', '.join(TARGETS)}")
+    return snapshot.labels if target == "solid" else snapshot.sheet_labels()
+
+
+def to_sample(snapshot: Snapshot, target: str = "solid", unseen_reach: int = 0) -> Sample:
+    """The snapshot as volumes; the query set is what a model with ``unseen_reach`` predicts."""
     proxies = snapshot.proxies()
     shape = proxies.lattice_shape
     features = point_features(proxies).t().reshape(len(CHANNELS), *shape)
-    query = seen_uncarved(proxies).reshape(shape)
-    labels = torch.as_tensor(snapshot.labels).reshape(shape)
+    query = predicted(proxies, unseen_reach).reshape(shape)
+    labels = torch.as_tensor(snapshot_labels(snapshot, target)).reshape(shape)
     return Sample(features.to(torch.float16), labels, query, snapshot.meta)
 
 
@@ -78,5 +91,5 @@ def balanced_bce(logits: torch.Tensor, labels: torch.Tensor, query: torch.Tensor
     return loss / n
 
 
-def samples_of(snapshots: Sequence[Snapshot]) -> list[Sample]:
-    return [to_sample(s) for s in snapshots]
+def samples_of(snapshots: Sequence[Snapshot], target: str = "solid", unseen_reach: int = 0) -> list[Sample]:
+    return [to_sample(s, target, unseen_reach) for s in snapshots]

@@ -140,6 +140,7 @@ def fit_shell_fill(snapshots: Sequence[Snapshot], factors: Sequence[float] = (0.
         {"thickness_factor": f, "log_likelihood": l, **p} for l, f, p in results]
 
 
-def write_weights(path: Path, net: OccupancyUNet, temperature: float, bias: float, info: dict) -> None:
-    save_weights(path, net, temperature, predict_unseen=False, extra={"bias": bias, **info})
+def write_weights(path: Path, net: OccupancyUNet, temperature: float, bias: float, info: dict,
+                  unseen_reach: int = 0) -> None:
+    save_weights(path, net, temperature, unseen_reach, extra={"bias": bias, **info})
 

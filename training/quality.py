@@ -37,18 +37,22 @@ def band_masks(proxies) -> dict[str, np.ndarray]:
     return {"all": query, "observed": query & observed, "occluded": query & ~observed, "never_seen": ~seen}
 
 
-def quality_table(snapshots: Sequence[Snapshot], models: Mapping[str, OccupancyModel]) -> dict:
-    """{model: {band: scores}} pooled over ``snapshots`` (the oracle is added automatically)."""
+def quality_table(snapshots: Sequence[Snapshot], models: Mapping[str, OccupancyModel], target: str = "solid") -> dict:
+    """{model: {band: scores}} pooled over ``snapshots`` against the ``target`` labels (the oracle
+    is added automatically)."""
+    from .dataset import snapshot_labels
+
     pooled: dict[str, dict[str, tuple[list, list]]] = {}
     for snapshot in snapshots:
         proxies = snapshot.proxies()
         masks = band_masks(proxies)
-        for name, model in {**models, "oracle": OracleOccupancy(snapshot.labels)}.items():
+        truth = snapshot_labels(snapshot, target)
+        for name, model in {**models, "oracle": OracleOccupancy(truth)}.items():
             p = model.predict(proxies).numpy()
             for band, mask in masks.items():
                 probs, labels = pooled.setdefault(name, {}).setdefault(band, ([], []))
                 probs.append(p[mask])
-                labels.append(snapshot.labels[mask])
+                labels.append(truth[mask])
     return {name: {band: scores(np.concatenate(p), np.concatenate(y)) for band, (p, y) in bands.items()}
             for name, bands in pooled.items()}
 

@@ -25,6 +25,8 @@ HELD_OUT_KIND = "cathedral"
 """The generator no training episode sees (the domain-shift check)."""
 LABEL_BAND_FACTOR = 0.5 * math.sqrt(3.0)
 """A proxy within this many spacings of the true surface is occupied (thin walls become closed sheets)."""
+DISTANCE_CAP = 8.0
+"""Spacings: the true-surface distance snapshots record is exact up to here and this value beyond."""
 
 
 @dataclass
@@ -39,10 +41,15 @@ class LabelledScene:
 
     def labels(self, positions: np.ndarray, spacing: float) -> np.ndarray:
         """[P] bool occupancy of world points [P, 3] at proxy ``spacing`` metres."""
+        return self.truth(positions, spacing)[0]
+
+    def truth(self, positions: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+        """([P] bool occupancy, [P] float32 distance to the true surface in spacings, capped at
+        ``DISTANCE_CAP``) of world points [P, 3]: the distance gives the surface-sheet labels."""
         positions = np.asarray(positions, dtype=np.float64)
-        inside = self.contains(positions)
-        distance, _ = self.surface.query(positions, distance_upper_bound=LABEL_BAND_FACTOR * spacing)
-        return inside | np.isfinite(distance)
+        distance, _ = self.surface.query(positions, distance_upper_bound=DISTANCE_CAP * spacing)
+        distance = np.minimum(distance / spacing, DISTANCE_CAP)
+        return self.contains(positions) | (distance <= LABEL_BAND_FACTOR), distance.astype(np.float32)
 
 
 def _similarity(yaw: float, scale: float) -> np.ndarray:

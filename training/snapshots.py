@@ -41,6 +41,18 @@ class Snapshot:
     state: dict[str, np.ndarray]  # the _STATE arrays and view_hist (bit-packed)
     labels: np.ndarray  # [P] bool
     meta: dict = field(default_factory=dict)  # scene, kind, strategy, step, density, robot
+    true_distance: np.ndarray | None = None  # [P] float16 spacings to the true surface, capped (older files: None)
+
+    def sheet_labels(self) -> np.ndarray:
+        """[P] bool: within ``LABEL_BAND_FACTOR`` spacings of the true surface (the surface as a
+        sheet, without the solid inside it), for models trained to imagine surfaces."""
+        from .scenes import LABEL_BAND_FACTOR
+
+        if self.true_distance is None:
+            raise ValueError("this snapshot was written without true-surface distances (before sheet labels "
+                             "existed): regenerate the data stage")
+        # float16 distances: the tolerance keeps the band's edge, the solid labels its exact cut
+        return self.labels & (self.true_distance.astype(np.float32) <= np.float32(LABEL_BAND_FACTOR) + 1e-3)
 
     def proxies(self, device: str = "cpu") -> ProxyPoints:
         """The :class:`ProxyPoints` exactly as they were."""
@@ -58,13 +70,14 @@ class Snapshot:
         return proxies
 
 
-def capture(proxies: ProxyPoints, labels: np.ndarray, meta: dict, count: int, seed: int) -> Snapshot:
+def capture(proxies: ProxyPoints, truth: tuple[np.ndarray, np.ndarray], meta: dict, count: int, seed: int) -> Snapshot:
     state = {name: getattr(proxies, name).cpu().numpy().copy() for name in _STATE}
     state["n_in_frustum"] = state["n_in_frustum"].astype(np.int16)
     state["n_behind"] = state["n_behind"].astype(np.int16)
     state["view_hist"] = np.packbits(proxies.view_hist.flatten(1).cpu().numpy(), axis=1)
     bounds = np.array([proxies.bounds.min, proxies.bounds.max], dtype=np.float64)
-    return Snapshot(bounds, count, seed, state, labels.copy(), dict(meta))
+    labels, distance = truth
+    return Snapshot(bounds, count, seed, state, labels.copy(), dict(meta), distance.astype(np.float16))
 
 
 def run_episode(labelled: LabelledScene, strategy: str, density: float, seed: int, start: int = 0,
@@ -82,7 +95,7 @@ def run_episode(labelled: LabelledScene, strategy: str, density: float, seed: in
                        planner=PlannerOptions(proxy_density=density))
     state = SessionState("training", spec, torch.device("cpu"), STRATEGIES[strategy])
     count = proxy_count(density)
-    labels = labelled.labels(state.proxies.positions.numpy(), state.proxies.spacing)
+    truth = labelled.truth(state.proxies.positions.numpy(), state.proxies.spacing)
     meta = {"scene": scene.name, "kind": labelled.kind, "strategy": strategy, "density": density,
             "robot": scene.spec.robot, "start": start}
     tracker = None if gt_points is None else CoverageTracker(gt_points, scene.spec.coverage_epsilon)
@@ -94,7 +107,7 @@ def run_episode(labelled: LabelledScene, strategy: str, density: float, seed: in
         if tracker is not None:
             tracker.update(depth_to_points(depth, rig.sensor.intrinsics, pose, rig.sensor.max_range))
         if step in steps:
-            snapshot = capture(state.proxies, labels, {**meta, "step": step}, count, seed)
+            snapshot = capture(state.proxies, truth, {**meta, "step": step}, count, seed)
             snapshot.state["pose"] = np.asarray(pose, dtype=np.float64).copy()
             if tracker is not None:
                 snapshot.state["covered"] = np.packbits(tracker.covered)
@@ -117,6 +130,8 @@ def save_snapshots(path: Path, snapshots: Sequence[Snapshot]) -> None:
         arrays[f"{i}/bounds"], arrays[f"{i}/labels"] = s.bounds, s.labels
         arrays[f"{i}/header"] = np.array([s.count, s.seed], dtype=np.int64)
         arrays[f"{i}/meta"] = np.array(repr(s.meta))
+        if s.true_distance is not None:
+            arrays[f"{i}/true_distance"] = s.true_distance
         for name, value in s.state.items():
             arrays[f"{i}/{name}"] = value
     tmp = path.with_suffix(".tmp.npz")
@@ -134,8 +149,9 @@ def load_snapshots(path: Path) -> list[Snapshot]:
         state = {name: data[f"{i}/{name}"] for name in (*_STATE, "view_hist", "pose", "covered")
                  if f"{i}/{name}" in data.files}
         count, seed = (int(v) for v in data[f"{i}/header"])
+        distance = data[f"{i}/true_distance"] if f"{i}/true_distance" in data.files else None
         out.append(Snapshot(data[f"{i}/bounds"], count, seed, state, data[f"{i}/labels"].astype(bool),
-                            ast.literal_eval(str(data[f"{i}/meta"]))))
+                            ast.literal_eval(str(data[f"{i}/meta"])), distance))
     return out
 
 
@@ -150,7 +166,7 @@ def start_pose_snapshots(labelled: LabelledScene, density: float, seed: int, cou
                        sensor_intrinsics=rig.sensor.intrinsics, sensor_range=scene.spec.sensor_range,
                        strategy="random", seed=seed, planner=PlannerOptions(proxy_density=density))
     state = SessionState("snapshots", spec, torch.device("cpu"), STRATEGIES["random"])
-    labels = labelled.labels(state.proxies.positions.numpy(), state.proxies.spacing)
+    truth = labelled.truth(state.proxies.positions.numpy(), state.proxies.spacing)
     meta = {"scene": scene.name, "kind": labelled.kind, "strategy": "start_poses", "density": density,
             "robot": scene.spec.robot}
     snapshots = []
@@ -158,5 +174,5 @@ def start_pose_snapshots(labelled: LabelledScene, density: float, seed: int, cou
         pose = scene.spec.start_pose(k % scene.spec.n_starts)
         state.integrate(ObserveRequest(seq=k, depth=rig.sensor.render(pose), pose=pose))
         if k + 1 in counts:
-            snapshots.append(capture(state.proxies, labels, {**meta, "step": k + 1}, proxy_count(density), seed))
+            snapshots.append(capture(state.proxies, truth, {**meta, "step": k + 1}, proxy_count(density), seed))
     return snapshots

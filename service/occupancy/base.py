@@ -60,13 +60,32 @@ def seen_uncarved(proxies: ProxyPoints) -> torch.Tensor:
     return (proxies.n_in_frustum > 0) & ~proxies.carved
 
 
-def apply_rules(raw: torch.Tensor, proxies: ProxyPoints, predict_unseen: bool = False) -> torch.Tensor:
+def near_seen(proxies: ProxyPoints, reach: int) -> torch.Tensor:
+    """[P] bool: points never in view within ``reach`` lattice cells (Chebyshev) of one that was."""
+    seen = (proxies.n_in_frustum > 0).reshape(1, 1, *proxies.lattice_shape).to(torch.float32)
+    grown = torch.nn.functional.max_pool3d(seen, 2 * reach + 1, stride=1, padding=reach) > 0
+    return grown.reshape(-1) & (proxies.n_in_frustum == 0)
+
+
+def predicted(proxies: ProxyPoints, unseen_reach: int = 0) -> torch.Tensor:
+    """[P] bool: the points whose occupancy a model decides: the seen, uncarved ones, plus with
+    ``unseen_reach`` > 0 the uncarved points never in view within that many cells of a seen one."""
+    mask = seen_uncarved(proxies)
+    if unseen_reach > 0:
+        mask = mask | (near_seen(proxies, unseen_reach) & ~proxies.carved)
+    return mask
+
+
+def apply_rules(raw: torch.Tensor, proxies: ProxyPoints, unseen_reach: int = 0) -> torch.Tensor:
     """The rules every model obeys, whatever ``raw`` [P] says: carved or swept points are free (0);
-    points never in view keep the prior 0.5 (so they give no Gaussian) unless ``predict_unseen``;
-    the rest is clamped into [0, 1]."""
+    points never in view keep the prior 0.5 (so they give no Gaussian), except, with
+    ``unseen_reach`` > 0, those within that many cells of a seen point (:func:`predicted`); the
+    rest is clamped into [0, 1]."""
     occupancy = raw.to(torch.float32).clamp(0.0, 1.0)
-    if not predict_unseen:
-        occupancy = torch.where(proxies.n_in_frustum == 0, torch.full_like(occupancy, PRIOR_OCCUPANCY), occupancy)
+    kept = (proxies.n_in_frustum == 0)
+    if unseen_reach > 0:
+        kept = kept & ~near_seen(proxies, unseen_reach)
+    occupancy = torch.where(kept, torch.full_like(occupancy, PRIOR_OCCUPANCY), occupancy)
     return torch.where(proxies.carved, torch.zeros_like(occupancy), occupancy)
 
 
@@ -79,7 +98,8 @@ class OccupancyBase:
     """
 
     name = "base"
-    predict_unseen = False
+    unseen_reach = 0
+    """Cells beyond the seen points within which the model predicts never-seen points (0: none)."""
     drops_hidden = True
     """Whether the plan leaves out Gaussians hidden inside an occupied volume (``build_gaussians``)."""
 
@@ -131,7 +151,7 @@ class OccupancyBase:
     def predict(self, proxies: ProxyPoints) -> torch.Tensor:
         if proxies is self._bound and self._cache is not None:
             return self._cache
-        occupancy = apply_rules(self.raw(proxies), proxies, self.predict_unseen)
+        occupancy = apply_rules(self.raw(proxies), proxies, self.unseen_reach)
         if proxies is self._bound:
             self._cache = occupancy
         return occupancy

@@ -43,7 +43,7 @@ class LearnedWeights:
     network: OccupancyUNet
     temperature: float
     bias: float
-    predict_unseen: bool
+    unseen_reach: int  # cells: never-seen points this close to a seen one are predicted too (0: none)
     metadata: dict[str, Any]
     _copies: dict[str, OccupancyUNet] = field(default_factory=dict, repr=False)
 
@@ -57,12 +57,13 @@ class LearnedWeights:
         return self._copies[key]
 
 
-def save_weights(path: str | Path, network: OccupancyUNet, temperature: float, predict_unseen: bool,
+def save_weights(path: str | Path, network: OccupancyUNet, temperature: float, unseen_reach: int = 0,
                  extra: dict[str, Any] | None = None) -> None:
     """Write ``network`` with the metadata :func:`load_weights` checks."""
     metadata = {
         "feature_version": FEATURE_VERSION, "channels": list(CHANNELS), "widths": list(network.widths),
-        "temperature": float(temperature), "predict_unseen": bool(predict_unseen), **(extra or {}),
+        "temperature": float(temperature), "predict_unseen": unseen_reach > 0, "unseen_reach": int(unseen_reach),
+        **(extra or {}),
     }
     state = {k: v.detach().cpu().clone() for k, v in network.state_dict().items()}
     torch.save({"state_dict": state, "metadata": metadata}, Path(path))
@@ -94,7 +95,7 @@ def load_weights(path: str | Path) -> LearnedWeights:
     for p in network.parameters():
         p.requires_grad_(False)
     return LearnedWeights(path.stem, network, float(meta["temperature"]), float(meta.get("bias", 0.0)),
-                          bool(meta["predict_unseen"]), dict(meta))
+                          int(meta.get("unseen_reach", 0)), dict(meta))
 
 
 def reference_volume() -> torch.Tensor:
@@ -144,7 +145,7 @@ class LearnedOccupancy(OccupancyBase):
     def __init__(self, weights: LearnedWeights):
         super().__init__()
         self.weights = weights
-        self.predict_unseen = weights.predict_unseen
+        self.unseen_reach = weights.unseen_reach
         self._grid: FeatureGrid | None = None
 
     def rebuild(self, proxies: ProxyPoints) -> None:

@@ -55,6 +55,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--occupancy", default=None, choices=OCCUPANCY_MODELS,
                         help="the planner's occupancy model for every run (default: the planner's, geometric); "
                         "compare models side by side with --sweep occupancy=geometric,learned")
+    parser.add_argument("--weights", default=None, metavar="NAME",
+                        help="with --occupancy learned: the weights every run uses, by name (default: the shipped "
+                        "ones); compare weights with --sweep occupancy_weights=A,B")
+    parser.add_argument("--occupancy-weights", action="append", default=[], metavar="DIR",
+                        help="a folder of extra weights (*.pt) for the daemon magician-bench starts, as "
+                        "magician-service --occupancy-weights (repeatable)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the scenes, sessions and novel views (default: %(default)s)")
     parser.add_argument("--sweep", action="append", default=[], metavar="NAME=V1,V2,...",
                         help="also run NAME at each value, others at the suite's settings (repeatable; see below)")
@@ -106,8 +112,10 @@ def suite_from_args(args) -> Suite:
         if args.steps < 1:
             raise BenchConfigError(f"--steps must be at least 1, got {args.steps}")
         changes["steps"] = args.steps
-    if args.occupancy is not None:
-        changes["planner"] = suite.planner.replace(occupancy=args.occupancy)
+    if args.occupancy is not None or args.weights is not None:
+        changes["planner"] = suite.planner.replace(
+            **({"occupancy": args.occupancy} if args.occupancy is not None else {}),
+            **({"occupancy_weights": args.weights} if args.weights is not None else {}))
     return dataclasses.replace(suite, **changes)
 
 
@@ -175,8 +183,13 @@ def _main(args) -> int:
                     check_name(args.planner)
                 except ValueError as exc:
                     raise BenchConfigError(str(exc)) from None
+            if args.connect and args.occupancy_weights:
+                raise BenchConfigError("--occupancy-weights is for the daemon magician-bench starts; start the one at "
+                                       "--connect with magician-service --occupancy-weights instead")
             connection = PlannerConnection(args.connect[0] if args.connect else None, args.planner, args.device,
-                                           out_dir, threads=args.daemon_threads)
+                                           out_dir, threads=args.daemon_threads,
+                                           daemon_args=[a for d in args.occupancy_weights
+                                                        for a in ("--occupancy-weights", str(Path(d).resolve()))])
             parallel = args.parallel or 1
         with connection:
             outcome = run_bench(suite, runs, out_dir, connection, scenes, plan_timeout=args.plan_timeout,

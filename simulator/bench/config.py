@@ -50,6 +50,7 @@ class PlannerSettings:
     proxy_density: float = PlannerOptions().proxy_density
     occupancy: str = PlannerOptions().occupancy
     discount: Optional[float] = None  # None: the robot's (ROBOT_DISCOUNT), resolved per scene by on_robot
+    occupancy_weights: Optional[str] = None  # a 'learned' model's weights by name; None: the shipped default
 
     def __post_init__(self) -> None:
         # Validated once, here, with the wire contract's own limits.
@@ -58,7 +59,8 @@ class PlannerSettings:
         try:
             PlanParams(horizon=self.horizon, beam_width=self.beam_width, execute_steps=self.execute_steps,
                        discount=self.discount)
-            PlannerOptions(proxy_density=self.proxy_density, occupancy=self.occupancy)
+            PlannerOptions(proxy_density=self.proxy_density, occupancy=self.occupancy,
+                           occupancy_weights=self.occupancy_weights)
         except ValidationError as exc:
             raise BenchConfigError(f"invalid planner settings {self.as_dict()}: {exc.errors()[0]['msg']}") from None
         if not 0.0 < self.planning_scale <= 1.0:
@@ -73,7 +75,7 @@ class PlannerSettings:
             "planning_scale": float(self.planning_scale), "proxy_density": float(self.proxy_density),
             # Added later: spelt out only when not the default, so that the keys of runs recorded
             # before these settings existed stay the keys of the same runs (the bench resumes them).
-        } | canonical_settings({"occupancy": self.occupancy,
+        } | canonical_settings({"occupancy": self.occupancy, "occupancy_weights": self.occupancy_weights,
                                 **({} if self.discount is None else {"discount": float(self.discount)})})
 
     def on_robot(self, kind: str) -> "PlannerSettings":
@@ -85,7 +87,7 @@ class PlannerSettings:
 LEGACY_DISCOUNT = 0.7
 """The discount every run had before it depended on the robot (issue 12): rows recorded then do not
 spell it out."""
-LATE_SETTINGS = {"occupancy": PlannerOptions().occupancy, "discount": LEGACY_DISCOUNT}
+LATE_SETTINGS = {"occupancy": PlannerOptions().occupancy, "discount": LEGACY_DISCOUNT, "occupancy_weights": None}
 """Settings added after runs were first recorded, with the value such rows ran at: a settings dict
 spells them out only when they differ from it (see ``PlannerSettings.as_dict``)."""
 
@@ -123,6 +125,9 @@ SWEEPS = {
         SweepParameter("execute_steps", int, ("magician",), "moves executed per plan N_f (paper Fig. 8)"),
         SweepParameter("occupancy", str, ("magician", "greedy", "frontier", "scone", "fisher"),
                        "occupancy model: geometric, shell_fill, learned (issue 11)"),
+        SweepParameter("occupancy_weights", str, ("magician", "greedy", "frontier", "scone", "fisher"),
+                       "weights of the learned model, by name (with --occupancy learned; extra ones from "
+                       "--occupancy-weights DIR)"),
         SweepParameter("discount", float, ("magician",), "discount gamma of the accumulated gain (0.7, 0.85, 1.0)"),
     )
 }

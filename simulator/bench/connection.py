@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 import subprocess
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 from ..daemon import loopback_endpoint, start_daemon, stop_daemon, wait_until_ready
 from .config import BenchError
@@ -18,8 +18,9 @@ class PlannerConnection:
     died during a run (that run is recorded as failed; the next one gets a fresh daemon)."""
 
     def __init__(self, connect: Optional[str], planner: Optional[str], device: str, log_dir: Path,
-                 threads: Optional[int] = None, ready_timeout: float = 60.0):
+                 threads: Optional[int] = None, ready_timeout: float = 60.0, daemon_args: Sequence[str] = ()):
         self.connect, self.device, self.log_dir, self.ready_timeout = connect, device, log_dir, ready_timeout
+        self.daemon_args = tuple(daemon_args)  # more magician-service flags for a daemon of ours
         self.threads = threads
         self.planner = planner or ("default" if connect else f"bench-{os.getpid()}")
         self.process: Optional[subprocess.Popen] = None
@@ -50,7 +51,7 @@ class PlannerConnection:
                 # shared with other work a descheduled thread stalls them all (plans 30x slower
                 # measured on a busy 2-core machine with 2 threads against 1).
                 env = {**os.environ, "OMP_NUM_THREADS": str(self.threads), "MKL_NUM_THREADS": str(self.threads)}
-            self.process = start_daemon(endpoint, self.planner, self.device, log, env=env)
+            self.process = start_daemon(endpoint, self.planner, self.device, log, env=env, extra_args=self.daemon_args)
             self.starts += 1
         # A daemon of ours that dies comes back empty (no --state-dir): retrying would only wait.
         client = PlannerClient(connect=endpoint, planner=self.planner, retry_s=0.0 if self.owns_daemon else 30.0)
