@@ -62,9 +62,13 @@ def seen_uncarved(proxies: ProxyPoints) -> torch.Tensor:
 
 def near_seen(proxies: ProxyPoints, reach: int) -> torch.Tensor:
     """[P] bool: points never in view within ``reach`` lattice cells (Chebyshev) of one that was."""
-    seen = (proxies.n_in_frustum > 0).reshape(1, 1, *proxies.lattice_shape).to(torch.float32)
-    grown = torch.nn.functional.max_pool3d(seen, 2 * reach + 1, stride=1, padding=reach) > 0
-    return grown.reshape(-1) & (proxies.n_in_frustum == 0)
+    grown = (proxies.n_in_frustum > 0).reshape(1, 1, *proxies.lattice_shape).to(torch.float32)
+    for axis in range(3):  # a cube's max is three 1-D maxes: 10x cheaper than one 3-D pool at reach 4
+        kernel = [1, 1, 1]
+        kernel[axis] = 2 * reach + 1
+        padding = [k // 2 for k in kernel]
+        grown = torch.nn.functional.max_pool3d(grown, kernel, stride=1, padding=padding)
+    return (grown > 0).reshape(-1) & (proxies.n_in_frustum == 0)
 
 
 def predicted(proxies: ProxyPoints, unseen_reach: int = 0) -> torch.Tensor:
