@@ -61,11 +61,12 @@ def rendered_gains(proxies, model: OccupancyModel, scene, poses: np.ndarray) -> 
 
 def gain_ranking(snapshots: Sequence[Snapshot], scenes: Mapping[str, tuple[LabelledScene, np.ndarray]],
                  models: Mapping[str, OccupancyModel]) -> dict:
-    """{model: {"spearman": mean rho, "top1": fraction, "n": snapshots}} over the snapshots whose
-    candidates' true gains are not all equal; ``scenes``: scene name → (scene, ground-truth points)."""
+    """{model: {"spearman": mean rho, "top1": fraction, "n": snapshots, "scenes": {scene: the same}}}
+    over the snapshots whose candidates' true gains are not all equal; ``scenes``: scene name →
+    (scene, ground-truth points)."""
     from magician.simulator.rig import simulator_for
 
-    per_model: dict[str, list[tuple[float, bool]]] = {name: [] for name in models}
+    per_model: dict[str, list[tuple[str, float, bool]]] = {name: [] for name in models}
     rigs, trees = {}, {}
     for snapshot in snapshots:
         name = snapshot.meta["scene"]
@@ -82,14 +83,26 @@ def gain_ranking(snapshots: Sequence[Snapshot], scenes: Mapping[str, tuple[Label
         for model_name, model in models.items():
             rendered = rendered_gains(proxies, model, labelled.scene, poses)
             rho = 0.0 if np.ptp(rendered) == 0 else float(spearmanr(rendered, truth).statistic)
-            per_model[model_name].append((rho, bool(truth[int(np.argmax(rendered))] == truth.max())))
-    return {name: {"spearman": float(np.mean([r for r, _ in rows])) if rows else float("nan"),
-                   "top1": float(np.mean([t for _, t in rows])) if rows else float("nan"), "n": len(rows)}
+            per_model[model_name].append((name, rho, bool(truth[int(np.argmax(rendered))] == truth.max())))
+    def pooled(rows):
+        return {"spearman": float(np.mean([r for _, r, _ in rows])) if rows else float("nan"),
+                "top1": float(np.mean([t for _, _, t in rows])) if rows else float("nan"), "n": len(rows)}
+
+    return {name: {**pooled(rows), "scenes": {scene: pooled([r for r in rows if r[0] == scene])
+                                              for scene in dict.fromkeys(r[0] for r in rows)}}
             for name, rows in per_model.items()}
 
 
 def ranking_markdown(table: dict) -> str:
+    """The pooled table, then Spearman rho per scene (a model can win the mean and lose a scene)."""
     lines = ["| model | Spearman rho | top-1 agreement | snapshots |", "|---|---:|---:|---:|"]
     for name, row in table.items():
         lines.append(f"| {name} | {row['spearman']:.3f} | {row['top1']:.3f} | {row['n']} |")
+    scenes = list(dict.fromkeys(scene for row in table.values() for scene in row.get("scenes", {})))
+    if scenes:
+        lines += ["", "| scene | " + " | ".join(f"rho {name}" for name in table) + " |",
+                  "|---|" + "---:|" * len(table)]
+        for scene in scenes:
+            cells = [table[name].get("scenes", {}).get(scene) for name in table]
+            lines.append(f"| {scene} | " + " | ".join("-" if c is None else f"{c['spearman']:.3f}" for c in cells) + " |")
     return "\n".join(lines)
