@@ -31,6 +31,7 @@ from .keys import (
 )
 from .messages import (
     DEFAULT_SENSOR_INTRINSICS,
+    DEFAULT_OCCUPANCY_WEIGHTS,
     OCCUPANCY_MODELS,
     ROBOT_DISCOUNT,
     STRATEGY_NAMES,

@@ -37,6 +37,11 @@ STRATEGY_NAMES = ("random", "scone", "greedy", "fisher", "frontier", "magician")
 OCCUPANCY_MODELS = ("geometric", "shell_fill", "learned")
 """The occupancy models a session may choose (``PlannerOptions.occupancy``)."""
 
+DEFAULT_OCCUPANCY_WEIGHTS = "unet_v2"
+"""Weights a ``learned`` session gets unless it names others (``PlannerOptions.occupancy_weights``):
+``unet_v2`` imagines the surface as a sheet and predicts never-seen points within 4 cells of seen
+ones; ``unet_v1`` (also shipped) imagined solids in the seen space only."""
+
 DEFAULT_SENSOR_INTRINSICS = Intrinsics.from_vertical_fov(456, 256, 60.0)
 """The simulator's depth camera: 456x256 pixels, 60 degrees vertical field of view."""
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS
 from magician.simulator.bench import report, report_rows, report_tables
 from magician.simulator.scenes import load_scene
 from magician.simulator.bench.config import (
@@ -344,7 +345,9 @@ def test_weights_of_the_learned_model_are_a_setting_of_their_own_and_only_for_it
     runs = plan_runs(dataclasses.replace(QUICK, planner=learned), seed=0, sweeps={"occupancy_weights": ["mine"]})
     extra = [r for r in runs if r.sweep]
     assert extra and all(r.settings.occupancy_weights == "mine" and r.settings.occupancy == "learned" for r in extra)
-    assert "occupancy_weights" not in learned.as_dict()  # rows recorded before the setting keep their keys
+    # The default weights are spelt out: a row of the weights shipped before is not taken for a run of these.
+    assert learned.as_dict()["occupancy_weights"] == DEFAULT_OCCUPANCY_WEIGHTS
+    assert "occupancy_weights" not in QUICK.planner.as_dict()  # geometric rows keep their keys
     assert learned.replace(occupancy_weights="mine").as_dict()["occupancy_weights"] == "mine"
     with pytest.raises(BenchConfigError, match="'learned' model only"):
         PlannerSettings(occupancy_weights="mine")

@@ -238,7 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
         "'ship' copies OUT/weights.pt into the package as --name, with its prediction on a fixed input.",
     )
     parser.add_argument("stage", choices=("data", "fit-shell", "train", "evaluate", "rank", "all", "ship"))
-    parser.add_argument("--name", default="unet_v1", help="ship stage: the weights' name in the package (default unet_v1)")
+    parser.add_argument("--name", default="unet_v2", help="ship stage: the weights' name in the package (default unet_v2)")
     parser.add_argument("--out", type=Path, required=True, help="working folder of the run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episode plan and of training (default 0)")
     parser.add_argument("--episodes-per-kind", type=int, default=3, help="training episodes per generator (default 3)")
@@ -246,12 +246,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=2500, help="optimiser steps (default 2500)")
     parser.add_argument("--crop", type=int, default=24, help="edge of the random training crops, cells (default 24)")
     parser.add_argument("--weights", type=Path, help="weights file to evaluate (default OUT/weights.pt)")
-    parser.add_argument("--target", choices=("solid", "sheet"), default="solid",
-                        help="train / evaluate: what counts as occupied: solid (inside the true solids or within "
-                        "0.87 spacings of their surface) or sheet (only that band around the surface) (default solid)")
-    parser.add_argument("--unseen-reach", type=int, default=0, metavar="CELLS",
-                        help="train: also predict never-seen points within CELLS lattice cells of a seen one "
-                        "(default 0: never-seen points keep the prior 0.5)")
+    parser.add_argument("--target", choices=("solid", "sheet"), default="sheet",
+                        help="train / evaluate: what counts as occupied: sheet (within 0.87 spacings of the true "
+                        "surface) or solid (that band and the inside of the solids) (default sheet)")
+    parser.add_argument("--unseen-reach", type=int, default=4, metavar="CELLS",
+                        help="train: also predict never-seen points within CELLS lattice cells of a seen one; 0: "
+                        "never-seen points keep the prior 0.5 (default 4)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="data stage: worker processes, one torch thread each (default 1; 2 on two cores)")
     parser.add_argument("--shard", default="0/1", metavar="I/N",

@@ -19,6 +19,8 @@ from typing import Any, Sequence
 
 import torch
 
+from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS
+
 from ..proxies import ProxyPoints
 from .base import ObservedFrame, OccupancyBase
 from .features import CHANNELS, FEATURE_VERSION, FeatureGrid
@@ -27,8 +29,8 @@ from .network import OccupancyUNet
 log = logging.getLogger("magician.service")
 
 SHIPPED_WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-DEFAULT_WEIGHTS = "unet_v1"
-"""Weights a ``learned`` session gets unless it names others."""
+DEFAULT_WEIGHTS = DEFAULT_OCCUPANCY_WEIGHTS
+"""Weights a ``learned`` session gets unless it names others (the wire contract's default)."""
 
 
 class WeightsError(ValueError):

@@ -8,7 +8,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Optional
 
-from magician.schemas import ROBOT_DISCOUNT, STRATEGY_NAMES, PlannerOptions, PlanParams
+from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS, ROBOT_DISCOUNT, STRATEGY_NAMES, PlannerOptions, PlanParams
 from magician.schemas.messages import PLANNING_SCALE
 
 COMPOUND_SCENES = ("compound_courtyard", "compound_arcade", "compound_village")
@@ -75,8 +75,17 @@ class PlannerSettings:
             "planning_scale": float(self.planning_scale), "proxy_density": float(self.proxy_density),
             # Added later: spelt out only when not the default, so that the keys of runs recorded
             # before these settings existed stay the keys of the same runs (the bench resumes them).
-        } | canonical_settings({"occupancy": self.occupancy, "occupancy_weights": self.occupancy_weights,
+        } | canonical_settings({"occupancy": self.occupancy, "occupancy_weights": self.weights_name,
                                 **({} if self.discount is None else {"discount": float(self.discount)})})
+
+    @property
+    def weights_name(self) -> Optional[str]:
+        """The learned model's weights by name, the default spelt out (a row of other weights, the
+        shipped default of an earlier version included, is never taken for this run); None for the
+        other models."""
+        if self.occupancy != "learned":
+            return None
+        return self.occupancy_weights or DEFAULT_OCCUPANCY_WEIGHTS
 
     def on_robot(self, kind: str) -> "PlannerSettings":
         """These settings for a robot of action-space ``kind``: the discount resolved to the robot's
