@@ -39,7 +39,7 @@ OCCUPANCY_MODELS = ("geometric", "shell_fill", "learned")
 
 DEFAULT_OCCUPANCY_WEIGHTS = "unet_v2"
 """Weights a ``learned`` session gets unless it names others (``PlannerOptions.occupancy_weights``):
-``unet_v2`` imagines the surface as a sheet and predicts never-seen points within 4 cells of seen
+``unet_v2`` imagines the surface as a sheet and predicts never-seen points within 8 cells of seen
 ones; ``unet_v1`` (also shipped) imagined solids in the seen space only."""
 
 DEFAULT_SENSOR_INTRINSICS = Intrinsics.from_vertical_fov(456, 256, 60.0)

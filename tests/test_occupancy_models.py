@@ -31,11 +31,11 @@ RANGE = 30.0
 AUROC_FLOOR = 0.74
 """Occluded-cell AUROC the shipped weights must reach on the held-out snapshots (the frames at the
 held-out scene's first 2 and 5 start poses: no planner picks them), judged on the labels the weights
-were trained for. On 2026-12-23 unet_v2 (sheet labels) measured 0.773 against geometric's 0.636;
+were trained for. On 2026-12-23 unet_v2 (sheet labels) measured 0.790 against geometric's 0.636;
 unet_v1 (solid labels) 0.882 against 0.678. The snapshots of a random episode, used before, moved
 between 0.79 and 0.94 on the same weights as the action space and the collision test changed."""
-UNSEEN_AUROC_FLOOR = 0.70
-"""The same for never-seen points, for weights that predict them (unet_v2: 0.782; every model that
+UNSEEN_AUROC_FLOOR = 0.80
+"""The same for never-seen points, for weights that predict them (unet_v2: 0.903; every model that
 leaves them at 0.5 scores 0.5)."""
 
 

@@ -142,8 +142,8 @@ def stage_fit_shell(out: Path) -> dict:
     return result
 
 
-def stage_train(out: Path, steps: int, seed: int, progress: bool, crop: int = 24, target: str = "solid",
-                unseen_reach: int = 0) -> Path:
+def stage_train(out: Path, steps: int, seed: int, progress: bool, crop: int = 24, target: str = "sheet",
+                unseen_reach: int = 8) -> Path:
     import torch
 
     from .dataset import samples_of
@@ -182,7 +182,7 @@ def evaluation_models(out: Path, weights: Path | None) -> dict:
     return models
 
 
-def stage_evaluate(out: Path, weights: Path | None, target: str = "solid") -> dict:
+def stage_evaluate(out: Path, weights: Path | None, target: str = "sheet") -> dict:
     from .quality import quality_markdown, quality_table
 
     table = quality_table(load_split(out, "eval"), evaluation_models(out, weights), target)
@@ -249,9 +249,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--target", choices=("solid", "sheet"), default="sheet",
                         help="train / evaluate: what counts as occupied: sheet (within 0.87 spacings of the true "
                         "surface) or solid (that band and the inside of the solids) (default sheet)")
-    parser.add_argument("--unseen-reach", type=int, default=4, metavar="CELLS",
+    parser.add_argument("--unseen-reach", type=int, default=8, metavar="CELLS",
                         help="train: also predict never-seen points within CELLS lattice cells of a seen one; 0: "
-                        "never-seen points keep the prior 0.5 (default 4)")
+                        "never-seen points keep the prior 0.5 (default 8)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="data stage: worker processes, one torch thread each (default 1; 2 on two cores)")
     parser.add_argument("--shard", default="0/1", metavar="I/N",
