@@ -21,6 +21,8 @@ from typing import Sequence  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS  # noqa: E402
+
 
 @dataclass(frozen=True)
 class EpisodePlan:
@@ -238,7 +240,9 @@ def build_parser() -> argparse.ArgumentParser:
         "'ship' copies OUT/weights.pt into the package as --name, with its prediction on a fixed input.",
     )
     parser.add_argument("stage", choices=("data", "fit-shell", "train", "evaluate", "rank", "all", "ship"))
-    parser.add_argument("--name", default="unet_v2", help="ship stage: the weights' name in the package (default unet_v2)")
+    parser.add_argument("--name", default=DEFAULT_OCCUPANCY_WEIGHTS,
+                        help=f"ship stage: the weights' name in the package (default {DEFAULT_OCCUPANCY_WEIGHTS}, "
+                        "the planner's default)")
     parser.add_argument("--out", type=Path, required=True, help="working folder of the run")
     parser.add_argument("--seed", type=int, default=0, help="seed of the episode plan and of training (default 0)")
     parser.add_argument("--episodes-per-kind", type=int, default=3, help="training episodes per generator (default 3)")

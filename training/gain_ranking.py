@@ -84,6 +84,7 @@ def gain_ranking(snapshots: Sequence[Snapshot], scenes: Mapping[str, tuple[Label
             rendered = rendered_gains(proxies, model, labelled.scene, poses)
             rho = 0.0 if np.ptp(rendered) == 0 else float(spearmanr(rendered, truth).statistic)
             per_model[model_name].append((name, rho, bool(truth[int(np.argmax(rendered))] == truth.max())))
+
     def pooled(rows):
         return {"spearman": float(np.mean([r for _, r, _ in rows])) if rows else float("nan"),
                 "top1": float(np.mean([t for _, _, t in rows])) if rows else float("nan"), "n": len(rows)}

@@ -86,10 +86,7 @@ def apply_rules(raw: torch.Tensor, proxies: ProxyPoints, unseen_reach: int = 0) 
     ``unseen_reach`` > 0, those within that many cells of a seen point (:func:`predicted`); the
     rest is clamped into [0, 1]."""
     occupancy = raw.to(torch.float32).clamp(0.0, 1.0)
-    kept = (proxies.n_in_frustum == 0)
-    if unseen_reach > 0:
-        kept = kept & ~near_seen(proxies, unseen_reach)
-    occupancy = torch.where(kept, torch.full_like(occupancy, PRIOR_OCCUPANCY), occupancy)
+    occupancy = torch.where(predicted(proxies, unseen_reach), occupancy, torch.full_like(occupancy, PRIOR_OCCUPANCY))
     return torch.where(proxies.carved, torch.zeros_like(occupancy), occupancy)
 
 
