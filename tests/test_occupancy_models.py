@@ -13,7 +13,7 @@ import torch
 import trimesh
 
 from magician.client import InvalidArgument
-from magician.schemas import Box, Intrinsics, PlannerOptions, pose_from_angles
+from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS, Box, Intrinsics, PlannerOptions, pose_from_angles
 from magician.service.gaussians import build_gaussians
 from magician.service.occupancy import (
     OCCUPANCY_REGISTRY, DEFAULT_WEIGHTS, GeometricOccupancy, LearnedOccupancy, ObservedFrame, ShellFillOccupancy,
@@ -268,8 +268,35 @@ def test_sheet_labels_are_the_band_around_the_true_surface_without_the_inside():
     solid, sheet = snapshot_labels(snapshot, "solid"), snapshot_labels(snapshot, "sheet")
     assert sheet.any() and not (sheet & ~solid).any()  # the band is part of the solid labels
     assert (solid & ~sheet).any()  # the inside of thick walls and of the ground is not a sheet
-    with pytest.raises(ValueError, match="expected one of solid, sheet"):
+    with pytest.raises(ValueError, match="expected one of solid, sheet, visible"):
         snapshot_labels(snapshot, "hollow")
+
+
+def test_visible_labels_leave_out_the_faces_no_camera_sees(tmp_path):
+    from magician.training.cli import add_visible_distances
+    from magician.training.dataset import snapshot_labels
+    from magician.training.scenes import labelled_scene
+    from magician.training.snapshots import load_snapshots, save_snapshots, start_pose_snapshots
+
+    labelled = labelled_scene("bridge", 1001)
+    snapshot = start_pose_snapshots(labelled, 0.25, 1001, counts=(1,))[0]
+    sheet, visible = snapshot_labels(snapshot, "sheet"), snapshot_labels(snapshot, "visible")
+    assert visible.any()
+    assert float(sheet[visible].mean()) > 0.95  # what a camera sees lies on the true surface
+    # The ground runs on under the bridge's abutments: a true surface that no allowed camera sees.
+    hidden = sheet & ~visible
+    assert hidden.sum() > 0.1 * sheet.sum()
+    positions = snapshot.proxies().positions.numpy()
+    assert bool(labelled.contains(positions[hidden] + np.array([0.0, 0.0, 0.5 * snapshot.proxies().spacing])).mean() > 0.5)
+    # A file written before visible labels existed gets them from the 'labels' stage, the same values.
+    snapshot.visible_distance, expected = None, snapshot.visible_distance
+    save_snapshots(tmp_path / "old.npz", [snapshot])
+    with pytest.raises(ValueError, match="run the 'labels' stage"):
+        snapshot_labels(load_snapshots(tmp_path / "old.npz")[0], "visible")
+    snapshot.meta.update(yaw=0.0, scale=1.0)
+    save_snapshots(tmp_path / "old.npz", [snapshot])
+    add_visible_distances(tmp_path / "old.npz")
+    assert np.array_equal(load_snapshots(tmp_path / "old.npz")[0].visible_distance, expected)
 
 
 def test_the_data_stage_writes_the_same_snapshots_in_two_worker_processes_as_in_one(tmp_path):
@@ -288,3 +315,25 @@ def test_the_data_stage_writes_the_same_snapshots_in_two_worker_processes_as_in_
             assert np.array_equal(a.labels, b.labels) and np.array_equal(a.true_distance, b.true_distance)
             assert all(np.array_equal(a.state[k], b.state[k]) for k in a.state)
         assert one[-1].state["n_in_frustum"].any()  # the episode observed something
+
+
+def test_second_round_episodes_are_driven_by_magician_imagining_with_the_given_weights(tmp_path):
+    import dataclasses
+
+    from magician.service.occupancy.learned import SHIPPED_WEIGHTS_DIR
+    from magician.training.cli import generate, second_round_plan, training_plan
+    from magician.training.snapshots import load_snapshots
+
+    weights = SHIPPED_WEIGHTS_DIR / f"{DEFAULT_OCCUPANCY_WEIGHTS}.pt"
+    second = second_round_plan(0, 2, weights)
+    assert {p.strategy for p in second} == {"magician"} and {p.split for p in second} == {"train"}
+    assert not {(p.kind, p.seed) for p in second} & {(p.kind, p.seed) for p in training_plan(0, 3, 1)}
+    plan = dataclasses.replace(next(p for p in second if p.kind == "statue"), density=0.25, steps=(0, 3))
+    geometric = dataclasses.replace(plan, weights=None)
+    assert plan.filename != geometric.filename and DEFAULT_OCCUPANCY_WEIGHTS in plan.filename
+    generate([plan, geometric], tmp_path, progress=False)
+    learned, plain = (load_snapshots(tmp_path / "train" / p.filename) for p in (plan, geometric))
+    assert [s.meta["step"] for s in learned] == [0, 3]
+    # the same scene, seed and start: only the model the look-ahead imagines with differs
+    assert np.array_equal(learned[0].state["pose"], plain[0].state["pose"])
+    assert not np.array_equal(learned[-1].state["pose"], plain[-1].state["pose"])

@@ -36,10 +36,12 @@ class EpisodePlan:
     yaw: float
     scale: float
     steps: tuple[int, ...]
+    weights: str | None = None  # the driver imagines with these learned weights (a second round); None: geometric
 
     @property
     def filename(self) -> str:
-        return f"{self.kind}_{self.seed}_{self.strategy}_{self.density:.2f}.npz"
+        driver = self.strategy if self.weights is None else f"{self.strategy}-{Path(self.weights).stem}"
+        return f"{self.kind}_{self.seed}_{driver}_{self.density:.2f}.npz"
 
 
 DRIVERS = ("random", "frontier", "greedy")
@@ -64,6 +66,31 @@ def training_plan(seed: int, per_kind: int, val_per_kind: int) -> list[EpisodePl
     return plans
 
 
+SECOND_ROUND_SEED_OFFSET = 50
+"""Second-round episodes take seeds 50.. within each generator's block of 100: disjoint from the first's."""
+
+
+def second_round_plan(seed: int, per_kind: int, weights: Path) -> list[EpisodePlan]:
+    """Training episodes driven by magician imagining with ``weights`` (issue 11 §4's second round):
+    the look-ahead leads the robot to states the first round's drivers rarely reach (far behind
+    the first surfaces, along imagined ones), and those are the states the model is used in."""
+    from .scenes import TRAINING_SEED_BASE, training_kinds
+    from .snapshots import TRAINING_STEPS
+
+    rng = np.random.default_rng([seed, 2])
+    plans = []
+    for k, kind in enumerate(training_kinds()):
+        for i in range(per_kind):
+            indoor = kind.startswith("indoor")
+            plans.append(EpisodePlan(
+                "train", kind, TRAINING_SEED_BASE + 100 * k + SECOND_ROUND_SEED_OFFSET + i, "magician",
+                density=float(round(math.exp(rng.uniform(math.log(0.5), math.log(2.0))), 2)),
+                yaw=float(rng.uniform(0, 2 * math.pi)), scale=float(rng.uniform(0.9, 1.1) if indoor else rng.uniform(0.8, 1.25)),
+                steps=TRAINING_STEPS, weights=str(Path(weights).resolve()),
+            ))
+    return plans
+
+
 def evaluation_plan() -> list[EpisodePlan]:
     """Benchmark-seed scenes (seed 0, as ``magician-bench`` builds them), greedy, density 1."""
     from magician.simulator.scenes.library import PROCEDURAL_SCENES
@@ -77,6 +104,7 @@ def run_plan(plan: EpisodePlan, out: Path) -> str:
     """One episode into ``OUT/<split>/<file>`` (skipped when there); returns its scene kind."""
     import torch
 
+    from magician.service.occupancy import LearnedOccupancy, load_weights
     from magician.simulator.ground_truth import visible_surface
 
     from .scenes import labelled_scene
@@ -89,7 +117,9 @@ def run_plan(plan: EpisodePlan, out: Path) -> str:
     target.parent.mkdir(parents=True, exist_ok=True)
     labelled = labelled_scene(plan.kind, plan.seed, plan.yaw, plan.scale)
     gt = visible_surface(labelled.scene, progress=False) if plan.split == "eval" else None  # for the gain ranking
-    snapshots = run_episode(labelled, plan.strategy, plan.density, plan.seed, steps=plan.steps, gt_points=gt)
+    occupancy = None if plan.weights is None else LearnedOccupancy(load_weights(Path(plan.weights)))
+    snapshots = run_episode(labelled, plan.strategy, plan.density, plan.seed, steps=plan.steps, gt_points=gt,
+                            occupancy=occupancy)
     for s in snapshots:
         s.meta.update(yaw=plan.yaw, scale=plan.scale, split=plan.split)
     save_snapshots(target, snapshots)
@@ -121,6 +151,52 @@ def generate(plans: Sequence[EpisodePlan], out: Path, progress: bool = True, sha
         with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
             for done in as_completed([pool.submit(run_plan, plan, out) for plan in todo]):
                 bar.set_postfix(scene=done.result())
+                bar.update(1)
+    bar.close()
+
+
+def add_visible_distances(path: Path) -> str:
+    """Give the snapshots of one episode file written before visible-surface labels existed their
+    ``visible_distance`` (rebuilding the scene from their metadata); returns the file's name."""
+    import torch
+
+    from .scenes import labelled_scene
+    from .snapshots import load_snapshots, save_snapshots
+
+    torch.set_num_threads(1)
+    snapshots = load_snapshots(path)
+    if all(s.visible_distance is not None for s in snapshots):
+        return path.name
+    first = snapshots[0]
+    labelled = labelled_scene(first.meta["kind"], first.seed, first.meta.get("yaw", 0.0), first.meta.get("scale", 1.0))
+    proxies = first.proxies()  # one lattice per episode: every snapshot of the file shares it
+    visible = labelled.visible_distance(proxies.positions.numpy(), proxies.spacing).astype(np.float16)
+    for s in snapshots:
+        s.visible_distance = visible
+    save_snapshots(path.resolve(), snapshots)  # through a link, into the file it names
+    return path.name
+
+
+def stage_labels(out: Path, progress: bool, jobs: int = 1) -> None:
+    """``add_visible_distances`` over every episode file of OUT that lacks them."""
+    from tqdm import tqdm
+
+    from .snapshots import load_snapshots
+
+    files = [f for split in ("train", "val", "eval") for f in sorted((out / split).glob("*.npz"))
+             if any(s.visible_distance is None for s in load_snapshots(f))]
+    bar = tqdm(total=len(files), desc="labels", unit="episode", disable=not progress)
+    if jobs <= 1:
+        for f in files:
+            add_visible_distances(f)
+            bar.update(1)
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+            for done in as_completed([pool.submit(add_visible_distances, f) for f in files]):
+                bar.set_postfix(file=done.result())
                 bar.update(1)
     bar.close()
 
@@ -237,9 +313,10 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Stages: data (episodes -> OUT/{train,val,eval}/*.npz), fit-shell (OUT/shell_fill.json), train "
         "(OUT/checkpoint.pt, OUT/weights.pt), evaluate (OUT/quality.{json,md}), rank (gain ranking of the first-step "
         "candidates, OUT/ranking.{json,md}); 'all' runs them in order. "
+        "'labels' adds the visible-surface distances to episode files written without them. "
         "'ship' copies OUT/weights.pt into the package as --name, with its prediction on a fixed input.",
     )
-    parser.add_argument("stage", choices=("data", "fit-shell", "train", "evaluate", "rank", "all", "ship"))
+    parser.add_argument("stage", choices=("data", "labels", "fit-shell", "train", "evaluate", "rank", "all", "ship"))
     parser.add_argument("--name", default=DEFAULT_OCCUPANCY_WEIGHTS,
                         help=f"ship stage: the weights' name in the package (default {DEFAULT_OCCUPANCY_WEIGHTS}, "
                         "the planner's default)")
@@ -250,12 +327,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--steps", type=int, default=2500, help="optimiser steps (default 2500)")
     parser.add_argument("--crop", type=int, default=24, help="edge of the random training crops, cells (default 24)")
     parser.add_argument("--weights", type=Path, help="weights file to evaluate (default OUT/weights.pt)")
-    parser.add_argument("--target", choices=("solid", "sheet"), default="sheet",
+    parser.add_argument("--target", choices=("solid", "sheet", "visible"), default="sheet",
                         help="train / evaluate: what counts as occupied: sheet (within 0.87 spacings of the true "
-                        "surface) or solid (that band and the inside of the solids) (default sheet)")
+                        "surface), visible (within 0.87 spacings of the surface some allowed camera sees, without the "
+                        "faces inside other solids) or solid (the sheet and the inside of the solids) (default sheet)")
     parser.add_argument("--unseen-reach", type=int, default=8, metavar="CELLS",
                         help="train: also predict never-seen points within CELLS lattice cells of a seen one; 0: "
                         "never-seen points keep the prior 0.5 (default 8)")
+    parser.add_argument("--second-round", type=Path, metavar="WEIGHTS",
+                        help="data stage: also run training episodes driven by magician imagining with WEIGHTS (the "
+                        "first round's OUT/weights.pt, say), then train on both rounds")
+    parser.add_argument("--second-round-per-kind", type=int, default=1, metavar="N",
+                        help="second-round episodes per generator (default 1)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="data stage: worker processes, one torch thread each (default 1; 2 on two cores)")
     parser.add_argument("--shard", default="0/1", metavar="I/N",
@@ -275,9 +358,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.stage in ("data", "all"):
         index, count = (int(v) for v in args.shard.split("/"))
         plans = training_plan(args.seed, args.episodes_per_kind, args.val_per_kind) + evaluation_plan()
+        if args.second_round is not None:
+            if not args.second_round.is_file():
+                raise SystemExit(f"magician-train-occupancy: --second-round {args.second_round}: no such weights file")
+            plans += second_round_plan(args.seed, args.second_round_per_kind, args.second_round)
         plans = [p for p in plans if args.split is None or p.split in args.split]
         generate(plans, out, progress, shard=(index, count), jobs=args.jobs)
         times["data"] = time.perf_counter() - t0
+    if args.stage == "labels":
+        stage_labels(out, progress, args.jobs)
+        times["labels"] = time.perf_counter() - t0
     if args.stage in ("fit-shell", "all"):
         t = time.perf_counter()
         stage_fit_shell(out)

@@ -27,16 +27,18 @@ class Sample:
     meta: dict
 
 
-TARGETS = ("solid", "sheet")
+TARGETS = ("solid", "sheet", "visible")
 """What a model learns to call occupied: ``solid``, the inside of the true solids plus the band
 around their surface (``Snapshot.labels``); ``sheet``, only that band (``Snapshot.sheet_labels``),
-the surface a view can see, as the oracle of ``bench/imagination_oracle.py`` imagines it."""
+as the oracle of ``bench/imagination_oracle.py`` imagines it; ``visible``, the band around the
+surface some allowed camera can see (``Snapshot.visible_labels``), which leaves out the faces no
+view can ever observe."""
 
 
 def snapshot_labels(snapshot: Snapshot, target: str = "solid") -> np.ndarray:
     if target not in TARGETS:
         raise ValueError(f"unknown label target {target!r}; expected one of {', '.join(TARGETS)}")
-    return snapshot.labels if target == "solid" else snapshot.sheet_labels()
+    return {"solid": lambda: snapshot.labels, "sheet": snapshot.sheet_labels, "visible": snapshot.visible_labels}[target]()
 
 
 def to_sample(snapshot: Snapshot, target: str = "solid", unseen_reach: int = 0) -> Sample:

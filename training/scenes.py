@@ -51,6 +51,19 @@ class LabelledScene:
         distance = np.minimum(distance / spacing, DISTANCE_CAP)
         return self.contains(positions) | (distance <= LABEL_BAND_FACTOR), distance.astype(np.float32)
 
+    def visible_distance(self, positions: np.ndarray, spacing: float, visible: np.ndarray | None = None) -> np.ndarray:
+        """[P] float32 distance in spacings, capped at ``DISTANCE_CAP``, of world points [P, 3] to the
+        *visible* surface: the ground truth's points that some allowed camera sees (DESIGN §8), or
+        ``visible`` when given (computed once and cached on disk otherwise). Unlike the true surface
+        it leaves out faces inside other solids, such as the ground running on under a building."""
+        if visible is None:
+            from magician.simulator.ground_truth import visible_surface
+
+            visible = visible_surface(self.scene, progress=False)
+        distance, _ = cKDTree(visible).query(np.asarray(positions, dtype=np.float64),
+                                             distance_upper_bound=DISTANCE_CAP * spacing)
+        return np.minimum(distance / spacing, DISTANCE_CAP).astype(np.float32)
+
 
 def _similarity(yaw: float, scale: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)

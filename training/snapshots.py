@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from magician.schemas import ObserveRequest, PlannerOptions, SessionSpec, depth_to_points
+from magician.service.occupancy import OccupancyModel
 from magician.service.proxies import VIEW_AZIMUTH_BINS, VIEW_ELEVATION_BINS, ProxyPoints, proxy_count
 from magician.service.session_state import SessionState
 from magician.service.strategies import STRATEGIES
@@ -42,6 +43,7 @@ class Snapshot:
     labels: np.ndarray  # [P] bool
     meta: dict = field(default_factory=dict)  # scene, kind, strategy, step, density, robot
     true_distance: np.ndarray | None = None  # [P] float16 spacings to the true surface, capped (older files: None)
+    visible_distance: np.ndarray | None = None  # [P] float16 spacings to the visible surface, capped (older: None)
 
     def sheet_labels(self) -> np.ndarray:
         """[P] bool: within ``LABEL_BAND_FACTOR`` spacings of the true surface (the surface as a
@@ -53,6 +55,18 @@ class Snapshot:
                              "existed): regenerate the data stage")
         # float16 distances: the tolerance keeps the band's edge, the solid labels its exact cut
         return self.labels & (self.true_distance.astype(np.float32) <= np.float32(LABEL_BAND_FACTOR) + 1e-3)
+
+    def visible_labels(self) -> np.ndarray:
+        """[P] bool: within ``LABEL_BAND_FACTOR`` spacings of the *visible* surface. The sheet
+        without the faces no camera can see (inside a wall, under a building): a model that
+        imagines those holds Gaussians that no view ever observes, and a look-ahead planner then
+        chases their gain for good (the bridge's plateaus, issue 11)."""
+        from .scenes import LABEL_BAND_FACTOR
+
+        if self.visible_distance is None:
+            raise ValueError("this snapshot was written without visible-surface distances: run the 'labels' "
+                             "stage (magician-train-occupancy labels --out DIR) or regenerate the data")
+        return self.visible_distance.astype(np.float32) <= np.float32(LABEL_BAND_FACTOR) + 1e-3
 
     def proxies(self, device: str = "cpu") -> ProxyPoints:
         """The :class:`ProxyPoints` exactly as they were."""
@@ -70,19 +84,24 @@ class Snapshot:
         return proxies
 
 
-def capture(proxies: ProxyPoints, truth: tuple[np.ndarray, np.ndarray], meta: dict, count: int, seed: int) -> Snapshot:
+def capture(proxies: ProxyPoints, truth: tuple[np.ndarray, np.ndarray], meta: dict, count: int, seed: int,
+            visible_distance: np.ndarray | None = None) -> Snapshot:
     state = {name: getattr(proxies, name).cpu().numpy().copy() for name in _STATE}
     state["n_in_frustum"] = state["n_in_frustum"].astype(np.int16)
     state["n_behind"] = state["n_behind"].astype(np.int16)
     state["view_hist"] = np.packbits(proxies.view_hist.flatten(1).cpu().numpy(), axis=1)
     bounds = np.array([proxies.bounds.min, proxies.bounds.max], dtype=np.float64)
     labels, distance = truth
-    return Snapshot(bounds, count, seed, state, labels.copy(), dict(meta), distance.astype(np.float16))
+    return Snapshot(bounds, count, seed, state, labels.copy(), dict(meta), distance.astype(np.float16),
+                    None if visible_distance is None else visible_distance.astype(np.float16))
 
 
 def run_episode(labelled: LabelledScene, strategy: str, density: float, seed: int, start: int = 0,
-                steps: Sequence[int] = TRAINING_STEPS, gt_points: np.ndarray | None = None) -> list[Snapshot]:
-    """Snapshots at ``steps`` of one in-process episode of ``strategy`` from start ``start``.
+                steps: Sequence[int] = TRAINING_STEPS, gt_points: np.ndarray | None = None,
+                occupancy: OccupancyModel | None = None) -> list[Snapshot]:
+    """Snapshots at ``steps`` of one in-process episode of ``strategy`` from start ``start``; the
+    planner imagines with ``occupancy`` (default: geometric), so a second round of data can be
+    driven by a planner that uses the first round's model and visits the states it leads to.
 
     With ``gt_points`` (the scene's visible surface, as the bench scores coverage) each snapshot
     also records which of them are covered (``state["covered"]``, bit-packed), for the gain ranking.
@@ -93,9 +112,10 @@ def run_episode(labelled: LabelledScene, strategy: str, density: float, seed: in
     spec = SessionSpec(bounds=scene.spec.bounds, action_space=space, sensor_intrinsics=rig.sensor.intrinsics,
                        sensor_range=scene.spec.sensor_range, strategy=strategy, seed=seed,
                        planner=PlannerOptions(proxy_density=density))
-    state = SessionState("training", spec, torch.device("cpu"), STRATEGIES[strategy])
+    state = SessionState("training", spec, torch.device("cpu"), STRATEGIES[strategy], occupancy)
     count = proxy_count(density)
     truth = labelled.truth(state.proxies.positions.numpy(), state.proxies.spacing)
+    visible = labelled.visible_distance(state.proxies.positions.numpy(), state.proxies.spacing, gt_points)
     meta = {"scene": scene.name, "kind": labelled.kind, "strategy": strategy, "density": density,
             "robot": scene.spec.robot, "start": start}
     tracker = None if gt_points is None else CoverageTracker(gt_points, scene.spec.coverage_epsilon)
@@ -107,7 +127,7 @@ def run_episode(labelled: LabelledScene, strategy: str, density: float, seed: in
         if tracker is not None:
             tracker.update(depth_to_points(depth, rig.sensor.intrinsics, pose, rig.sensor.max_range))
         if step in steps:
-            snapshot = capture(state.proxies, truth, {**meta, "step": step}, count, seed)
+            snapshot = capture(state.proxies, truth, {**meta, "step": step}, count, seed, visible)
             snapshot.state["pose"] = np.asarray(pose, dtype=np.float64).copy()
             if tracker is not None:
                 snapshot.state["covered"] = np.packbits(tracker.covered)
@@ -132,6 +152,8 @@ def save_snapshots(path: Path, snapshots: Sequence[Snapshot]) -> None:
         arrays[f"{i}/meta"] = np.array(repr(s.meta))
         if s.true_distance is not None:
             arrays[f"{i}/true_distance"] = s.true_distance
+        if s.visible_distance is not None:
+            arrays[f"{i}/visible_distance"] = s.visible_distance
         for name, value in s.state.items():
             arrays[f"{i}/{name}"] = value
     tmp = path.with_suffix(".tmp.npz")
@@ -149,9 +171,10 @@ def load_snapshots(path: Path) -> list[Snapshot]:
         state = {name: data[f"{i}/{name}"] for name in (*_STATE, "view_hist", "pose", "covered")
                  if f"{i}/{name}" in data.files}
         count, seed = (int(v) for v in data[f"{i}/header"])
-        distance = data[f"{i}/true_distance"] if f"{i}/true_distance" in data.files else None
+        distance, visible = (data[f"{i}/{name}"] if f"{i}/{name}" in data.files else None
+                             for name in ("true_distance", "visible_distance"))
         out.append(Snapshot(data[f"{i}/bounds"], count, seed, state, data[f"{i}/labels"].astype(bool),
-                            ast.literal_eval(str(data[f"{i}/meta"])), distance))
+                            ast.literal_eval(str(data[f"{i}/meta"])), distance, visible))
     return out
 
 
@@ -167,6 +190,7 @@ def start_pose_snapshots(labelled: LabelledScene, density: float, seed: int, cou
                        strategy="random", seed=seed, planner=PlannerOptions(proxy_density=density))
     state = SessionState("snapshots", spec, torch.device("cpu"), STRATEGIES["random"])
     truth = labelled.truth(state.proxies.positions.numpy(), state.proxies.spacing)
+    visible = labelled.visible_distance(state.proxies.positions.numpy(), state.proxies.spacing)
     meta = {"scene": scene.name, "kind": labelled.kind, "strategy": "start_poses", "density": density,
             "robot": scene.spec.robot}
     snapshots = []
@@ -174,5 +198,5 @@ def start_pose_snapshots(labelled: LabelledScene, density: float, seed: int, cou
         pose = scene.spec.start_pose(k % scene.spec.n_starts)
         state.integrate(ObserveRequest(seq=k, depth=rig.sensor.render(pose), pose=pose))
         if k + 1 in counts:
-            snapshots.append(capture(state.proxies, truth, {**meta, "step": k + 1}, proxy_count(density), seed))
+            snapshots.append(capture(state.proxies, truth, {**meta, "step": k + 1}, proxy_count(density), seed, visible))
     return snapshots
