@@ -221,7 +221,9 @@ def stage_fit_shell(out: Path) -> dict:
 
 
 def stage_train(out: Path, steps: int, seed: int, progress: bool, crop: int = 24, target: str = "sheet",
-                unseen_reach: int = 8) -> Path:
+                unseen_reach: int = 8, into: Path | None = None) -> Path:
+    """Train on OUT's train split, calibrate on its val split; checkpoint and weights go to ``into``
+    (default OUT)."""
     import torch
 
     from .dataset import samples_of
@@ -232,13 +234,16 @@ def stage_train(out: Path, steps: int, seed: int, progress: bool, crop: int = 24
     train = samples_of(load_split(out, "train"), target, unseen_reach)
     val = samples_of(load_split(out, "val"), target, unseen_reach)
     config = TrainConfig(steps=steps, seed=seed, crop=crop)
-    net, losses = train_network(train, config, checkpoint=out / "checkpoint.pt", progress=progress)
+    into = into or out
+    into.mkdir(parents=True, exist_ok=True)
+    net, losses = train_network(train, config, checkpoint=into / "checkpoint.pt", progress=progress)
     temperature, bias = fit_temperature(net, val)
-    path = out / "weights.pt"
+    path = into / "weights.pt"
     write_weights(path, net, temperature, bias, {
         "train_steps": steps, "crop": crop, "seed": seed, "train_samples": len(train), "val_samples": len(val),
         "final_loss": float(np.mean(losses[-100:])), "lattice": "jittered proxy lattice, C order (x, y, z)",
-        "target": target}, unseen_reach)
+        "target": target, "second_round_episodes": sum("_magician-" in f.name for f in (out / "train").glob("*.npz"))},
+        unseen_reach)
     print(f"trained {steps} steps in {time.perf_counter() - t0:.0f} s: loss {losses[0]:.3f} -> "
           f"{np.mean(losses[-100:]):.3f}; temperature {temperature:.3f}, bias {bias:.3f}; wrote {path}")
     return path
@@ -339,6 +344,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "first round's OUT/weights.pt, say), then train on both rounds")
     parser.add_argument("--second-round-per-kind", type=int, default=1, metavar="N",
                         help="second-round episodes per generator (default 1)")
+    parser.add_argument("--rounds", type=int, choices=(1, 2), default=1,
+                        help="all: 2 trains a first model (OUT/round1/), runs the second round's episodes with it "
+                        "(as --second-round), and trains the final model on both rounds (default 1: no second round, "
+                        "the recipe of unet_v2; a second round with visible labels planned worse, see the README)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="data stage: worker processes, one torch thread each (default 1; 2 on two cores)")
     parser.add_argument("--shard", default="0/1", metavar="I/N",
@@ -372,6 +381,14 @@ def main(argv: list[str] | None = None) -> int:
         t = time.perf_counter()
         stage_fit_shell(out)
         times["fit-shell"] = time.perf_counter() - t
+    if args.stage == "all" and args.rounds == 2:  # round 1's model drives the second round's episodes
+        t = time.perf_counter()
+        first = stage_train(out, args.steps, args.seed, progress, args.crop, args.target, args.unseen_reach,
+                            into=out / "round1")
+        times["train-round1"] = time.perf_counter() - t
+        t = time.perf_counter()
+        generate(second_round_plan(args.seed, args.second_round_per_kind, first), out, progress, jobs=args.jobs)
+        times["data-round2"] = time.perf_counter() - t
     if args.stage in ("train", "all"):
         t = time.perf_counter()
         stage_train(out, args.steps, args.seed, progress, args.crop, args.target, args.unseen_reach)
