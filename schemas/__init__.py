@@ -32,6 +32,7 @@ from .keys import (
 from .messages import (
     DEFAULT_SENSOR_INTRINSICS,
     DEFAULT_OCCUPANCY_WEIGHTS,
+    MODEL_DISCOUNT,
     OCCUPANCY_MODELS,
     ROBOT_DISCOUNT,
     STRATEGY_NAMES,
@@ -66,6 +67,7 @@ from .messages import (
     SessionSpec,
     StateReply,
     StateRequest,
+    default_discount,
     error_details,
     validation_error_body,
 )

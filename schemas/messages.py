@@ -57,7 +57,8 @@ class PlanParams(WireModel):
     execute_steps: int = Field(default=1, ge=1, le=200, description="N_f: steps the robot should execute before replanning")
     discount: Optional[float] = Field(
         default=None, gt=0.0, le=1.0,
-        description="gamma: a trajectory scores sum_i gamma^(i-1) G(c_i); default: the robot's (ROBOT_DISCOUNT), "
+        description="gamma: a trajectory scores sum_i gamma^(i-1) G(c_i); default: the robot's (ROBOT_DISCOUNT; "
+        "MODEL_DISCOUNT where it depends on the occupancy model: 0.85 for a drone with 'learned'), "
         "0.7 on a drone grid, where 1 (the paper's plain sum) lets replanning postpone the best view step after "
         "step (castle start 1, 30 steps: AUC 0.14 at 1, 0.25 at 0.9, 0.35 at 0.7, 0.32 at 0.5), and 1.0 for a "
         "planar robot, whose 30-degree turns make a view a few steps away weigh too little under 0.7 (indoor "
@@ -104,7 +105,19 @@ class PlanParams(WireModel):
 
 ROBOT_DISCOUNT: dict[str, float] = {"drone_grid": 0.7, "planar": 1.0}
 """The discount a session gets when its spec does not give one, by action-space kind (see
-:attr:`PlanParams.discount`)."""
+:attr:`PlanParams.discount`), unless ``MODEL_DISCOUNT`` names its occupancy model too."""
+
+MODEL_DISCOUNT: dict[tuple[str, str], float] = {("drone_grid", "learned"): 0.85}
+"""Robot defaults that depend on the occupancy model. A drone with the learned model, which
+imagines surfaces a few cells into unseen space, plans better when the gain a few steps ahead
+weighs more: over the default suite's 30 outdoor runs (2026-12-23) magician with ``unet_v2`` at
+0.85 beat greedy by +0.035 AUC against +0.024 at 0.7, while the geometric model, whose far gain is
+largely phantom, lost 0.013 at 0.85. Planar robots keep 1.0 (0.85 indoors: -0.035)."""
+
+
+def default_discount(kind: str, occupancy: str = "geometric") -> float:
+    """The discount a session of action-space ``kind`` and ``occupancy`` model gets by default."""
+    return MODEL_DISCOUNT.get((kind, occupancy), ROBOT_DISCOUNT.get(kind, 0.7))
 
 
 class PlannerOptions(WireModel):
@@ -166,7 +179,7 @@ class SessionSpec(WireModel):
         # Resolved here, once: a session's params are always complete, so plans and the journal
         # never depend on a default that could change between versions.
         if self.params.discount is None:
-            self.params = self.params.merged(discount=ROBOT_DISCOUNT.get(self.action_space.kind, 0.7))
+            self.params = self.params.merged(discount=default_discount(self.action_space.kind, self.planner.occupancy))
         return self
 
     @model_validator(mode="after")

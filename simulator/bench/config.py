@@ -8,7 +8,7 @@ import json
 from dataclasses import dataclass, field
 from typing import Optional
 
-from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS, ROBOT_DISCOUNT, STRATEGY_NAMES, PlannerOptions, PlanParams
+from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS, STRATEGY_NAMES, PlannerOptions, PlanParams, default_discount
 from magician.schemas.messages import PLANNING_SCALE
 
 COMPOUND_SCENES = ("compound_courtyard", "compound_arcade", "compound_village")
@@ -49,7 +49,7 @@ class PlannerSettings:
     planning_scale: float = PLANNING_SCALE
     proxy_density: float = PlannerOptions().proxy_density
     occupancy: str = PlannerOptions().occupancy
-    discount: Optional[float] = None  # None: the robot's (ROBOT_DISCOUNT), resolved per scene by on_robot
+    discount: Optional[float] = None  # None: the robot's (default_discount), resolved per scene by on_robot
     occupancy_weights: Optional[str] = None  # a 'learned' model's weights by name; None: the shipped default
 
     def __post_init__(self) -> None:
@@ -88,9 +88,10 @@ class PlannerSettings:
         return self.occupancy_weights or DEFAULT_OCCUPANCY_WEIGHTS
 
     def on_robot(self, kind: str) -> "PlannerSettings":
-        """These settings for a robot of action-space ``kind``: the discount resolved to the robot's
-        default where none was given (what the planner would pick), so a run's key says what ran."""
-        return self if self.discount is not None else self.replace(discount=ROBOT_DISCOUNT.get(kind, LEGACY_DISCOUNT))
+        """These settings for a robot of action-space ``kind``: the discount resolved to the default
+        of that robot with this occupancy model where none was given (what the planner would pick),
+        so a run's key says what ran."""
+        return self if self.discount is not None else self.replace(discount=default_discount(kind, self.occupancy))
 
 
 LEGACY_DISCOUNT = 0.7

@@ -12,7 +12,7 @@ from typing import Callable, Iterable, Optional, Sequence
 
 import numpy as np
 
-from magician.schemas import ROBOT_DISCOUNT, STRATEGY_NAMES
+from magician.schemas import STRATEGY_NAMES, default_discount
 
 from ..metrics import episode_metrics
 from .config import canonical_settings, setting_of
@@ -99,7 +99,8 @@ def configuration_of(row: dict) -> str:
     that is the row's robot's default counts as "the robot's": a suite of drones and planar robots
     at their defaults is one configuration."""
     settings = dict(canonical_settings(row["settings"]))
-    robot_default = ROBOT_DISCOUNT.get(ROBOT_KINDS.get(row.get("robot", "drone"), "drone_grid"))
+    robot_default = default_discount(ROBOT_KINDS.get(row.get("robot", "drone"), "drone_grid"),
+                                     setting_of(row["settings"], "occupancy"))
     if setting_of(row["settings"], "discount") == robot_default:
         settings["discount"] = "robot"
     return json.dumps({"steps": row["steps"], "seed": row["seed"], "settings": settings}, sort_keys=True)
