@@ -47,6 +47,14 @@ class EpisodePlan:
 DRIVERS = ("random", "frontier", "greedy")
 
 
+def _jitter(rng: np.random.Generator, kind: str) -> dict:
+    """An episode's proxy density (0.5-2x, log-uniform), yaw and scale (less on indoor floors)."""
+    indoor = kind.startswith("indoor")
+    return {"density": float(round(math.exp(rng.uniform(math.log(0.5), math.log(2.0))), 2)),
+            "yaw": float(rng.uniform(0, 2 * math.pi)),
+            "scale": float(rng.uniform(0.9, 1.1) if indoor else rng.uniform(0.8, 1.25))}
+
+
 def training_plan(seed: int, per_kind: int, val_per_kind: int) -> list[EpisodePlan]:
     from .scenes import TRAINING_SEED_BASE, training_kinds
     from .snapshots import TRAINING_STEPS
@@ -56,13 +64,8 @@ def training_plan(seed: int, per_kind: int, val_per_kind: int) -> list[EpisodePl
     for k, kind in enumerate(training_kinds()):
         for i in range(per_kind + val_per_kind):
             split = "train" if i < per_kind else "val"
-            indoor = kind.startswith("indoor")
-            plans.append(EpisodePlan(
-                split, kind, TRAINING_SEED_BASE + 100 * k + i, DRIVERS[(k + i) % len(DRIVERS)],
-                density=float(round(math.exp(rng.uniform(math.log(0.5), math.log(2.0))), 2)),
-                yaw=float(rng.uniform(0, 2 * math.pi)), scale=float(rng.uniform(0.9, 1.1) if indoor else rng.uniform(0.8, 1.25)),
-                steps=TRAINING_STEPS,
-            ))
+            plans.append(EpisodePlan(split, kind, TRAINING_SEED_BASE + 100 * k + i, DRIVERS[(k + i) % len(DRIVERS)],
+                                     **_jitter(rng, kind), steps=TRAINING_STEPS))
     return plans
 
 
@@ -81,13 +84,9 @@ def second_round_plan(seed: int, per_kind: int, weights: Path) -> list[EpisodePl
     plans = []
     for k, kind in enumerate(training_kinds()):
         for i in range(per_kind):
-            indoor = kind.startswith("indoor")
-            plans.append(EpisodePlan(
-                "train", kind, TRAINING_SEED_BASE + 100 * k + SECOND_ROUND_SEED_OFFSET + i, "magician",
-                density=float(round(math.exp(rng.uniform(math.log(0.5), math.log(2.0))), 2)),
-                yaw=float(rng.uniform(0, 2 * math.pi)), scale=float(rng.uniform(0.9, 1.1) if indoor else rng.uniform(0.8, 1.25)),
-                steps=TRAINING_STEPS, weights=str(Path(weights).resolve()),
-            ))
+            plans.append(EpisodePlan("train", kind, TRAINING_SEED_BASE + 100 * k + SECOND_ROUND_SEED_OFFSET + i,
+                                     "magician", **_jitter(rng, kind), steps=TRAINING_STEPS,
+                                     weights=str(Path(weights).resolve())))
     return plans
 
 
@@ -137,22 +136,26 @@ def generate(plans: Sequence[EpisodePlan], out: Path, progress: bool = True, sha
     todo = [p for k, p in enumerate(plans) if k % count == index and not (out / p.split / p.filename).is_file()]
     # One episode of every generator before the second of any: a run stopped early still covers them all.
     todo.sort(key=lambda p: p.seed % 100)
-    bar = tqdm(total=len(todo), desc="episodes", unit="episode", disable=not progress)
-    if jobs <= 1:
-        for plan in todo:
-            bar.set_postfix(scene=plan.kind, driver=plan.strategy)
-            run_plan(plan, out)
+    with tqdm(total=len(todo), desc="episodes", unit="episode", disable=not progress) as bar:
+        for kind in _each(run_plan, [(plan, out) for plan in todo], jobs):
+            bar.set_postfix(scene=kind)
             bar.update(1)
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
 
-        # spawn, not fork: a forked child inherits torch's thread pools and Embree state mid-use.
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for done in as_completed([pool.submit(run_plan, plan, out) for plan in todo]):
-                bar.set_postfix(scene=done.result())
-                bar.update(1)
-    bar.close()
+
+def _each(fn, calls: Sequence[tuple], jobs: int):
+    """``fn(*call)`` for every call, yielding the results: in order in this process when ``jobs`` <= 1,
+    else as they finish in ``jobs`` worker processes."""
+    if jobs <= 1:
+        for call in calls:
+            yield fn(*call)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    # spawn, not fork: a forked child inherits torch's thread pools and Embree state mid-use.
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
+        for done in as_completed([pool.submit(fn, *call) for call in calls]):
+            yield done.result()
 
 
 def add_visible_distances(path: Path) -> str:
@@ -161,12 +164,12 @@ def add_visible_distances(path: Path) -> str:
     import torch
 
     from .scenes import labelled_scene
-    from .snapshots import load_snapshots, save_snapshots
+    from .snapshots import has_visible_distances, load_snapshots, save_snapshots
 
     torch.set_num_threads(1)
-    snapshots = load_snapshots(path)
-    if all(s.visible_distance is not None for s in snapshots):
+    if has_visible_distances(path):
         return path.name
+    snapshots = load_snapshots(path)
     first = snapshots[0]
     labelled = labelled_scene(first.meta["kind"], first.seed, first.meta.get("yaw", 0.0), first.meta.get("scale", 1.0))
     proxies = first.proxies()  # one lattice per episode: every snapshot of the file shares it
@@ -181,24 +184,14 @@ def stage_labels(out: Path, progress: bool, jobs: int = 1) -> None:
     """``add_visible_distances`` over every episode file of OUT that lacks them."""
     from tqdm import tqdm
 
-    from .snapshots import load_snapshots
+    from .snapshots import has_visible_distances
 
     files = [f for split in ("train", "val", "eval") for f in sorted((out / split).glob("*.npz"))
-             if any(s.visible_distance is None for s in load_snapshots(f))]
-    bar = tqdm(total=len(files), desc="labels", unit="episode", disable=not progress)
-    if jobs <= 1:
-        for f in files:
-            add_visible_distances(f)
+             if not has_visible_distances(f)]
+    with tqdm(total=len(files), desc="labels", unit="episode", disable=not progress) as bar:
+        for name in _each(add_visible_distances, [(f,) for f in files], jobs):
+            bar.set_postfix(file=name)
             bar.update(1)
-    else:
-        import multiprocessing
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
-            for done in as_completed([pool.submit(add_visible_distances, f) for f in files]):
-                bar.set_postfix(file=done.result())
-                bar.update(1)
-    bar.close()
 
 
 def load_split(out: Path, split: str):

@@ -161,6 +161,14 @@ def save_snapshots(path: Path, snapshots: Sequence[Snapshot]) -> None:
     tmp.replace(path)
 
 
+def has_visible_distances(path: Path) -> bool:
+    """Whether every snapshot of an episode file records ``visible_distance`` (reads the file's
+    index only, not its arrays)."""
+    with np.load(path) as data:
+        names = set(data.files)
+    return all(f"{key[: -len('header')]}visible_distance" in names for key in names if key.endswith("/header"))
+
+
 def load_snapshots(path: Path) -> list[Snapshot]:
     import ast
 
