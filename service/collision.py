@@ -10,7 +10,9 @@ obstacle points on a small disc across the move, :data:`PATCH_RADIUS` collision 
 the robot was stopped (see :meth:`Refusal.obstacle_centre`). The patch keeps the planner from
 driving into the same spot from another pose. It is deliberately small: an earlier square wall one
 move length wide boxed the robot in on coarse grids (14-17 m moves, two refusals, 94 steps of
-rotating in place), since it blocked the moves of every neighbouring pose as well.
+rotating in place), since it blocked the moves of every neighbouring pose as well. Only two
+refusals side by side on a drone grow it (:data:`WALL_REACH`): then the surface between them is
+evidence, and the same move beside them is closed.
 """
 
 from __future__ import annotations
@@ -27,6 +29,14 @@ PATCH_RADIUS = 1.5
 a point, but how much larger nothing says. The patch blocks the moves that pass within 2.5 radii of
 its centre: the planner keeps off that spot, and on a coarse grid (moves of 3 radii and more) the
 same move one pose to the side stays free."""
+WALL_REACH = 1.5
+"""Refusals of one wall: two refused moves of the same direction (within 10 degrees) whose obstacle
+centres lie on one plane across the move (within a collision radius) and at most this many move
+lengths apart sideways. Each refusal's patch then reaches as far sideways as its farthest partner,
+plus its own :data:`PATCH_RADIUS`. One refusal says a spot is blocked; two side by side say the
+surface between them is, and the planner that only sees spots walks along a shelf floor the map
+never observed, refused at every cell (a warehouse pod, 24 refusals in 60 steps). A drone only: a
+wheeled robot meets walls with doorways in them, and its refusals stay spots."""
 PATCH_OFFSET = 1.5
 """The patch stands this many collision radii beyond where the robot was stopped: the planner keeps
 one radius from an obstacle, and the extra half keeps a move sideways from the stop point free of
@@ -88,7 +98,8 @@ class CollisionChecker:
         self.band = None if band is None else (float(band[0]), float(band[1]))
         self.refusals = [r if isinstance(r, Refusal) else Refusal(*r) for r in blocked_segments]
         self.patches = bool(patches)
-        extra = [refusal_patch(r, self.radius) for r in self.refusals] if patches else []
+        reach = wall_reach(self.refusals, self.radius) if band is None else [0.0] * len(self.refusals)
+        extra = [refusal_patch(r, self.radius, d) for r, d in zip(self.refusals, reach)] if patches else []
         self.n_patch_points = int(sum(len(e) for e in extra))
         points = np.concatenate([np.asarray(points, dtype=np.float64).reshape(-1, 3), *extra])
         if self.band is not None:
@@ -140,9 +151,36 @@ class CollisionChecker:
         return free
 
 
-def refusal_patch(refusal: Refusal, radius: float) -> np.ndarray:
+def wall_reach(refusals: Sequence[Refusal], radius: float) -> list[float]:
+    """Per refusal, how far sideways (metres) its farthest partner on the same wall lies (0 without
+    one; see :data:`WALL_REACH`)."""
+    n = len(refusals)
+    reach = [0.0] * n
+    if n < 2:
+        return reach
+    moves = np.array([np.asarray(r.target, dtype=np.float64) - np.asarray(r.start, dtype=np.float64) for r in refusals])
+    lengths = np.linalg.norm(moves, axis=1)
+    axes = moves / np.maximum(lengths, 1e-12)[:, None]
+    centres = np.array([r.obstacle_centre(radius) for r in refusals])
+    for i in range(n):
+        if lengths[i] < 1e-9:
+            continue
+        offset = centres - centres[i]
+        across = offset @ axes[i]
+        sideways = np.linalg.norm(offset - across[:, None] * axes[i], axis=1)
+        partner = ((axes @ axes[i] > np.cos(np.radians(10.0))) & (np.abs(across) <= radius)
+                   & (sideways <= WALL_REACH * lengths[i]) & (lengths >= 1e-9))
+        partner[i] = False
+        if partner.any():
+            reach[i] = float(sideways[partner].max())
+    return reach
+
+
+def refusal_patch(refusal: Refusal, radius: float, reach: float = 0.0) -> np.ndarray:
     """[K, 3] points every ``radius / 2`` metres (so no segment slips between them) on the disc of
-    radius ``PATCH_RADIUS * radius`` through :meth:`Refusal.obstacle_centre`, across the move."""
+    radius ``PATCH_RADIUS * radius + reach`` through :meth:`Refusal.obstacle_centre`, across the
+    move (``reach``: the sideways distance to the farthest refusal of the same wall, see
+    :func:`wall_reach`)."""
     move = np.asarray(refusal.target, dtype=np.float64) - np.asarray(refusal.start, dtype=np.float64)
     length = float(np.linalg.norm(move))
     if length < 1e-9:
@@ -152,7 +190,7 @@ def refusal_patch(refusal: Refusal, radius: float) -> np.ndarray:
     u = np.cross(axis, helper)
     u /= np.linalg.norm(u)
     v = np.cross(axis, u)
-    half = PATCH_RADIUS * radius
+    half = PATCH_RADIUS * radius + reach
     steps = np.linspace(-half, half, int(np.ceil(2 * half / (radius / 2.0))) + 1)
     a, b = (g.reshape(-1, 1) for g in np.meshgrid(steps, steps, indexing="ij"))
     disc = (a**2 + b**2 <= (half + 1e-9) ** 2).ravel()

@@ -337,6 +337,50 @@ def test_a_refusal_in_a_narrow_street_leaves_the_way_over_the_obstacle_open():
     assert "x+" in free_moves(state, above) and robot.try_move(space.pose(above), space.pose((3, 0, 1, 2, 3)))
 
 
+def test_two_refusals_side_by_side_close_the_same_move_beside_them():
+    """A shelf board the camera never looked at (it faces out over the board's edge): refused the
+    descent at one cell, the robot used to step one cell aside and be refused again, cell after
+    cell (a warehouse pod from pybullet_data, 24 refusals in 60 steps). One refusal is a spot: the
+    descent one cell aside stays free. Two side by side are a surface: the descent from the cells
+    beside them is closed too; the moves along the board and the way back up stay open, and a
+    descent farther away than WALL_REACH move lengths is not taken for the same board."""
+    board = slab((-20, -20, 9.0), (20, 20, 9.3))
+    mesh = trimesh.util.concatenate([slab((-60, -60, -1), (60, 60, 0)), board])
+    space = DroneGridSpace(camera_box=Box(min=(-16, -16, 4), max=(40, 16, 16)), nx=7, ny=4, nz=2,
+                           n_elevation=1, n_azimuth=4)
+    sensor, robot = DepthSensor(mesh, SENSOR, max_range=80.0), Robot(mesh, clearance=0.5)
+    state = make_state(space, Box(min=(-60, -60, -1), max=(60, 60, 20)), radius=1.0, sensor_range=80.0)
+    a, b, c = (1, 1, 1, 0, 2), (1, 2, 1, 0, 2), (2, 1, 1, 0, 2)  # above the board, looking along it (azimuth 180)
+    pose = space.pose(a)
+    observe(state, sensor, pose)
+    assert "z-" in free_moves(state, a), "the planner has not seen the board"
+    refuse(state, sensor, robot, pose, "z-", report=True)
+    assert "z-" in free_moves(state, b), "one refusal is a spot: the descent beside it stays open"
+    pose = space.pose(b)
+    observe(state, sensor, pose, MoveReport(outcome="made", target=pose[:3, 3]))
+    refuse(state, sensor, robot, pose, "z-", report=True)
+    assert len(state.refused_segments) == 2
+    for beside in (c, (0, 1, 1, 0, 2), (0, 2, 1, 0, 2)):
+        assert "z-" not in free_moves(state, beside), f"{beside}: the same board"
+        assert not robot.try_move(space.pose(beside), execute_action(space, space.pose(beside), "z-"))
+    assert {"x+", "x-", "y-"} <= free_moves(state, a) and {"x+", "x-", "y+"} <= free_moves(state, b)
+    far = (6, 1, 1, 0, 2)  # 28 m aside: off the board, where the descent is free on the true mesh as well
+    assert "z-" in free_moves(state, far) and robot.try_move(space.pose(far), space.pose((6, 1, 0, 0, 2)))
+
+
+def test_refusals_of_other_directions_or_planes_are_no_wall():
+    from magician.service.collision import Refusal, wall_reach
+
+    down = Refusal(np.array([0.0, 0.0, 10.0]), np.array([0.0, 0.0, 4.0]), travelled=0.1)
+    aside = Refusal(np.array([4.0, 0.0, 10.0]), np.array([4.0, 0.0, 4.0]), travelled=0.1)
+    lower = Refusal(np.array([4.0, 0.0, 8.0]), np.array([4.0, 0.0, 2.0]), travelled=0.1)  # stopped 2 m lower
+    sideways = Refusal(np.array([4.0, 0.0, 10.0]), np.array([10.0, 0.0, 10.0]), travelled=0.1)
+    far = Refusal(np.array([40.0, 0.0, 10.0]), np.array([40.0, 0.0, 4.0]), travelled=0.1)
+    assert wall_reach([down, aside], 1.0) == pytest.approx([4.0, 4.0])
+    assert wall_reach([down, lower, sideways, far], 1.0) == [0.0] * 4
+    assert wall_reach([down], 1.0) == [0.0]
+
+
 # ---------------------------------------------------------------- the last way out, and saying no_free_move
 
 
