@@ -337,3 +337,38 @@ def test_second_round_episodes_are_driven_by_magician_imagining_with_the_given_w
     # the same scene, seed and start: only the model the look-ahead imagines with differs
     assert np.array_equal(learned[0].state["pose"], plain[0].state["pose"])
     assert not np.array_equal(learned[-1].state["pose"], plain[-1].state["pose"])
+
+
+def test_mesh_files_are_scored_apart_with_sheet_labels_and_rebuilt_from_their_snapshots(tmp_path):
+    """The held-out mesh files of issue 11 §4: an OBJ loaded as the bench loads it, an evaluation
+    episode into OUT/meshes/, labelled by the distance to its surface only (a file has no inside
+    test), and rebuilt from the snapshot's metadata for the gain ranking."""
+    import dataclasses
+
+    import trimesh
+
+    from magician.training.cli import MESH_SPLIT, generate, mesh_evaluation_plan, scored_splits
+    from magician.training.scenes import LABEL_BAND_FACTOR, labelled_from_meta, labelled_mesh
+    from magician.training.snapshots import load_snapshots
+
+    path = tmp_path / "plinth.obj"
+    trimesh.util.concatenate([trimesh.creation.box(extents=(40, 40, 1)).apply_translation((0, 0, -0.5)),
+                              trimesh.creation.box(extents=(6, 6, 9)).apply_translation((0, 0, 4.5))]).export(path)
+    labelled = labelled_mesh(path)
+    assert labelled.kind == "plinth" and labelled.scene.spec.robot == "drone"
+    spacing = 0.5
+    occupied, distance = labelled.truth(np.array([[3.0, 0.0, 4.0], [0.0, 0.0, 4.0], [10.0, 10.0, 5.0]]), spacing)
+    assert occupied.tolist() == [True, False, False]  # on the face; inside the block (no inside test); in the air
+    assert distance[0] <= LABEL_BAND_FACTOR < distance[1]
+
+    (plan,) = mesh_evaluation_plan([path])
+    plan = dataclasses.replace(plan, density=0.25, steps=(0, 2))
+    assert plan.split == MESH_SPLIT and plan.strategy == "greedy" and plan.mesh == str(path.resolve())
+    assert scored_splits(tmp_path / "out") == [("eval", "")]
+    generate([plan], tmp_path / "out", progress=False)
+    assert scored_splits(tmp_path / "out") == [("eval", ""), (MESH_SPLIT, "_meshes")]
+    snapshots = load_snapshots(tmp_path / "out" / MESH_SPLIT / plan.filename)
+    assert [s.meta["step"] for s in snapshots] == [0, 2] and all("covered" in s.state for s in snapshots)
+    assert snapshots[-1].labels.any() and not snapshots[-1].labels.all()
+    rebuilt = labelled_from_meta(snapshots[-1].meta, snapshots[-1].seed)
+    assert rebuilt.scene.hash == labelled.scene.hash and rebuilt.kind == "plinth"

@@ -37,6 +37,7 @@ class EpisodePlan:
     scale: float
     steps: tuple[int, ...]
     weights: str | None = None  # the driver imagines with these learned weights (a second round); None: geometric
+    mesh: str | None = None  # a mesh file instead of a generator (the held-out meshes; kind is its stem)
 
     @property
     def filename(self) -> str:
@@ -99,6 +100,20 @@ def evaluation_plan() -> list[EpisodePlan]:
     return [EpisodePlan("eval", kind, 0, "greedy", 1.0, 0.0, 1.0, EVALUATION_STEPS) for kind in PROCEDURAL_SCENES]
 
 
+MESH_SPLIT = "meshes"
+"""Where the episodes on mesh files go: scored apart from the procedural eval split (quality_meshes.md,
+ranking_meshes.md), since they answer another question: does the model carry over to meshes no
+generator made?"""
+
+
+def mesh_evaluation_plan(meshes: Sequence[str | Path]) -> list[EpisodePlan]:
+    """The evaluation episodes (greedy, density 1, start 0) on mesh files, loaded as magician-bench loads them."""
+    from .snapshots import EVALUATION_STEPS
+
+    return [EpisodePlan(MESH_SPLIT, Path(m).stem, 0, "greedy", 1.0, 0.0, 1.0, EVALUATION_STEPS, mesh=str(Path(m).resolve()))
+            for m in meshes]
+
+
 def run_plan(plan: EpisodePlan, out: Path) -> str:
     """One episode into ``OUT/<split>/<file>`` (skipped when there); returns its scene kind."""
     import torch
@@ -106,7 +121,7 @@ def run_plan(plan: EpisodePlan, out: Path) -> str:
     from magician.service.occupancy import LearnedOccupancy, load_weights
     from magician.simulator.ground_truth import visible_surface
 
-    from .scenes import labelled_scene
+    from .scenes import labelled_mesh, labelled_scene
     from .snapshots import run_episode, save_snapshots
 
     torch.set_num_threads(1)
@@ -114,13 +129,14 @@ def run_plan(plan: EpisodePlan, out: Path) -> str:
     if target.is_file():  # another process did it meanwhile
         return plan.kind
     target.parent.mkdir(parents=True, exist_ok=True)
-    labelled = labelled_scene(plan.kind, plan.seed, plan.yaw, plan.scale)
-    gt = visible_surface(labelled.scene, progress=False) if plan.split == "eval" else None  # for the gain ranking
+    labelled = labelled_mesh(plan.mesh) if plan.mesh else labelled_scene(plan.kind, plan.seed, plan.yaw, plan.scale)
+    scored = plan.split in ("eval", MESH_SPLIT)
+    gt = visible_surface(labelled.scene, progress=False) if scored else None  # for the gain ranking
     occupancy = None if plan.weights is None else LearnedOccupancy(load_weights(Path(plan.weights)))
     snapshots = run_episode(labelled, plan.strategy, plan.density, plan.seed, steps=plan.steps, gt_points=gt,
                             occupancy=occupancy)
     for s in snapshots:
-        s.meta.update(yaw=plan.yaw, scale=plan.scale, split=plan.split)
+        s.meta.update(yaw=plan.yaw, scale=plan.scale, split=plan.split, **({"mesh": plan.mesh} if plan.mesh else {}))
     save_snapshots(target, snapshots)
     return plan.kind
 
@@ -163,7 +179,7 @@ def add_visible_distances(path: Path) -> str:
     ``visible_distance`` (rebuilding the scene from their metadata); returns the file's name."""
     import torch
 
-    from .scenes import labelled_scene
+    from .scenes import labelled_from_meta
     from .snapshots import has_visible_distances, load_snapshots, save_snapshots
 
     torch.set_num_threads(1)
@@ -171,7 +187,7 @@ def add_visible_distances(path: Path) -> str:
         return path.name
     snapshots = load_snapshots(path)
     first = snapshots[0]
-    labelled = labelled_scene(first.meta["kind"], first.seed, first.meta.get("yaw", 0.0), first.meta.get("scale", 1.0))
+    labelled = labelled_from_meta(first.meta, first.seed)
     proxies = first.proxies()  # one lattice per episode: every snapshot of the file shares it
     visible = labelled.visible_distance(proxies.positions.numpy(), proxies.spacing).astype(np.float16)
     for s in snapshots:
@@ -186,7 +202,7 @@ def stage_labels(out: Path, progress: bool, jobs: int = 1) -> None:
 
     from .snapshots import has_visible_distances
 
-    files = [f for split in ("train", "val", "eval") for f in sorted((out / split).glob("*.npz"))
+    files = [f for split in ("train", "val", "eval", MESH_SPLIT) for f in sorted((out / split).glob("*.npz"))
              if not has_visible_distances(f)]
     with tqdm(total=len(files), desc="labels", unit="episode", disable=not progress) as bar:
         for name in _each(add_visible_distances, [(f,) for f in files], jobs):
@@ -258,35 +274,49 @@ def evaluation_models(out: Path, weights: Path | None) -> dict:
     return models
 
 
+def scored_splits(out: Path) -> list[tuple[str, str]]:
+    """(split, output suffix) of the splits the evaluate and rank stages score: the procedural eval
+    split, and the mesh files' when the data stage ran with ``--meshes``."""
+    return [("eval", "")] + ([(MESH_SPLIT, "_meshes")] if any((out / MESH_SPLIT).glob("*.npz")) else [])
+
+
 def stage_evaluate(out: Path, weights: Path | None, target: str = "sheet") -> dict:
+    """OUT/quality.{json,md} (and OUT/quality_meshes.* for the mesh files); returns the eval split's table."""
     from .quality import quality_markdown, quality_table
 
-    table = quality_table(load_split(out, "eval"), evaluation_models(out, weights), target)
-    (out / "quality.json").write_text(json.dumps(table, indent=1))
-    text = quality_markdown(table)
-    (out / "quality.md").write_text(text + "\n")
-    print(text)
-    return table
+    tables = {}
+    for split, suffix in scored_splits(out):
+        table = quality_table(load_split(out, split), evaluation_models(out, weights), target)
+        (out / f"quality{suffix}.json").write_text(json.dumps(table, indent=1))
+        text = quality_markdown(table)
+        (out / f"quality{suffix}.md").write_text(text + "\n")
+        print(f"{split}:\n{text}")
+        tables[split] = table
+    return tables["eval"]
 
 
 def stage_rank(out: Path, weights: Path | None) -> dict:
+    """OUT/ranking.{json,md} (and OUT/ranking_meshes.* for the mesh files); returns the eval split's table."""
     from magician.simulator.ground_truth import visible_surface
 
     from .gain_ranking import gain_ranking, ranking_markdown
-    from .scenes import labelled_scene
+    from .scenes import labelled_from_meta
 
-    snapshots = [s for s in load_split(out, "eval") if "covered" in s.state]
-    scenes = {}
-    for s in snapshots:
-        if s.meta["scene"] not in scenes:
-            labelled = labelled_scene(s.meta["kind"], 0)
-            scenes[s.meta["scene"]] = (labelled, visible_surface(labelled.scene, progress=False))
-    table = gain_ranking(snapshots, scenes, evaluation_models(out, weights))
-    (out / "ranking.json").write_text(json.dumps(table, indent=1))
-    text = ranking_markdown(table)
-    (out / "ranking.md").write_text(text + "\n")
-    print(text)
-    return table
+    tables = {}
+    for split, suffix in scored_splits(out):
+        snapshots = [s for s in load_split(out, split) if "covered" in s.state]
+        scenes = {}
+        for s in snapshots:
+            if s.meta["scene"] not in scenes:
+                labelled = labelled_from_meta(s.meta, 0)
+                scenes[s.meta["scene"]] = (labelled, visible_surface(labelled.scene, progress=False))
+        table = gain_ranking(snapshots, scenes, evaluation_models(out, weights))
+        (out / f"ranking{suffix}.json").write_text(json.dumps(table, indent=1))
+        text = ranking_markdown(table)
+        (out / f"ranking{suffix}.md").write_text(text + "\n")
+        print(f"{split}:\n{text}")
+        tables[split] = table
+    return tables["eval"]
 
 
 def ship(weights: Path, name: str) -> Path:
@@ -345,7 +375,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="data stage: worker processes, one torch thread each (default 1; 2 on two cores)")
     parser.add_argument("--shard", default="0/1", metavar="I/N",
                         help="data stage: run every N-th episode from the I-th, to share the work between N processes")
-    parser.add_argument("--split", nargs="+", choices=("train", "val", "eval"), default=None,
+    parser.add_argument("--meshes", nargs="+", default=[], metavar="FILE",
+                        help="data stage: also run the evaluation episode on these mesh files (Z-up, metres; "
+                        "loaded as magician-bench --scenes FILE loads them), into OUT/meshes/; evaluate and rank then "
+                        "score them apart (quality_meshes.md, ranking_meshes.md). Never trained on")
+    parser.add_argument("--split", nargs="+", choices=("train", "val", "eval", MESH_SPLIT), default=None,
                         help="data stage: only the episodes of these splits (default: all)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     return parser
@@ -360,6 +394,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.stage in ("data", "all"):
         index, count = (int(v) for v in args.shard.split("/"))
         plans = training_plan(args.seed, args.episodes_per_kind, args.val_per_kind) + evaluation_plan()
+        plans += mesh_evaluation_plan(args.meshes)
         if args.second_round is not None:
             if not args.second_round.is_file():
                 raise SystemExit(f"magician-train-occupancy: --second-round {args.second_round}: no such weights file")

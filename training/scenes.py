@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -104,6 +105,33 @@ def labelled_scene(kind: str, seed: int, yaw: float = 0.0, scale: float = 1.0, s
 
     scene = Scene(name=name, mesh=mesh, spec=spec, hash=mesh_hash(mesh))
     return LabelledScene(scene, kind, seed, contains, cKDTree(samples))
+
+
+def labelled_mesh(path: str | Path) -> LabelledScene:
+    """A mesh file, loaded as ``magician-bench --scenes FILE`` loads it (its auto spec, seed 0),
+    with the surface-sheet labels only: a file says nothing of what is inside (most are not
+    watertight), so ``contains`` is empty and the ``sheet`` target is the one to score it on.
+
+    The kind is the file's stem. Surface samples are 0.25 m apart, or 1/400 of the mean extent on
+    a small object, so they stay well under its proxy spacing."""
+    from magician.simulator.scenes import load_scene
+
+    scene = load_scene(str(path))
+    step = min(0.25, float(np.mean(scene.spec.bounds.extent)) / 400.0)
+    count = int(min(2_000_000, max(50_000, scene.mesh.area / step**2)))
+    samples, _ = trimesh.sample.sample_surface(scene.mesh, count, seed=0)
+
+    def contains(points: np.ndarray) -> np.ndarray:
+        return np.zeros(len(points), dtype=bool)
+
+    return LabelledScene(scene, Path(path).stem, 0, contains, cKDTree(samples))
+
+
+def labelled_from_meta(meta: dict, seed: int) -> LabelledScene:
+    """The labelled scene a snapshot of ``seed`` was taken in, rebuilt from its metadata."""
+    if meta.get("mesh"):
+        return labelled_mesh(meta["mesh"])
+    return labelled_scene(meta["kind"], seed, meta.get("yaw", 0.0), meta.get("scale", 1.0))
 
 
 def training_kinds() -> list[str]:
