@@ -280,18 +280,22 @@ def scored_splits(out: Path) -> list[tuple[str, str]]:
     return [("eval", "")] + ([(MESH_SPLIT, "_meshes")] if any((out / MESH_SPLIT).glob("*.npz")) else [])
 
 
+def _write_table(out: Path, stem: str, split: str, table, markdown) -> None:
+    """OUT/<stem>.json and OUT/<stem>.md, and the markdown on stdout under the split's name."""
+    (out / f"{stem}.json").write_text(json.dumps(table, indent=1))
+    text = markdown(table)
+    (out / f"{stem}.md").write_text(text + "\n")
+    print(f"{split}:\n{text}")
+
+
 def stage_evaluate(out: Path, weights: Path | None, target: str = "sheet") -> dict:
     """OUT/quality.{json,md} (and OUT/quality_meshes.* for the mesh files); returns the eval split's table."""
     from .quality import quality_markdown, quality_table
 
     tables = {}
     for split, suffix in scored_splits(out):
-        table = quality_table(load_split(out, split), evaluation_models(out, weights), target)
-        (out / f"quality{suffix}.json").write_text(json.dumps(table, indent=1))
-        text = quality_markdown(table)
-        (out / f"quality{suffix}.md").write_text(text + "\n")
-        print(f"{split}:\n{text}")
-        tables[split] = table
+        tables[split] = quality_table(load_split(out, split), evaluation_models(out, weights), target)
+        _write_table(out, f"quality{suffix}", split, tables[split], quality_markdown)
     return tables["eval"]
 
 
@@ -310,12 +314,8 @@ def stage_rank(out: Path, weights: Path | None) -> dict:
             if s.meta["scene"] not in scenes:
                 labelled = labelled_from_meta(s.meta, 0)
                 scenes[s.meta["scene"]] = (labelled, visible_surface(labelled.scene, progress=False))
-        table = gain_ranking(snapshots, scenes, evaluation_models(out, weights))
-        (out / f"ranking{suffix}.json").write_text(json.dumps(table, indent=1))
-        text = ranking_markdown(table)
-        (out / f"ranking{suffix}.md").write_text(text + "\n")
-        print(f"{split}:\n{text}")
-        tables[split] = table
+        tables[split] = gain_ranking(snapshots, scenes, evaluation_models(out, weights))
+        _write_table(out, f"ranking{suffix}", split, tables[split], ranking_markdown)
     return tables["eval"]
 
 
