@@ -78,7 +78,7 @@ def raw(client: PlannerClient, key: str, body: dict | bytes | None, timeout: flo
 def test_without_its_token_a_session_can_be_neither_read_fed_reset_nor_closed(client, small_spec, frame):
     spec = small_spec()
     with client.create_session(spec) as session:
-        assert len(session.token) >= 22  # >= 128 bits, url-safe base64
+        assert len(session.token) >= 32 and set(session.token) <= set("0123456789abcdef")  # >= 128 bits; never "-x..."
         session.observe(*frame(spec))
         depth, pose = frame(spec)
         for procedure, body in [("state", {}), ("observe", {"seq": 5, "depth": depth, "pose": pose}),
