@@ -382,9 +382,7 @@ class Dispatcher:
                     {"session_id": session_id},
                 )
         cost = self._check_fits(spec)
-        # 192 bits in hex: a url-safe base64 token starts with "-" one time in 64, and a CLI then
-        # reads "--token -x..." as two options (magician viewer --token failed so in CI).
-        token = secrets.token_hex(24)
+        token = secrets.token_hex(24)  # 192 bits; hex, as "--token -x..." (base64, 1 in 64) reads as two options
         state = self._build(session_id, spec)
         journal = None
         if self.journal is not None:
