@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import binomtest
 
-DEFAULTS = {"occupancy": "geometric", "discount": 0.7}
+DEFAULTS = {"occupancy": "geometric", "discount": 0.7, "gain_stall_plans": 0}
 
 
 def row_value(row: dict, key: str):

@@ -89,6 +89,13 @@ class PlanParams(WireModel):
         "a random one), the frontier path only if none is free; 0 turns this test off (trap_steps 0 turns every "
         "trap test off)",
     )
+    gain_stall_plans: int = Field(
+        default=5, ge=0, le=1000,
+        description="a look-ahead strategy (magician) with an occupancy model other than 'geometric' whose last this "
+        "many plans in a row found a best accumulated gain under 0.1 x the first plan's plans for the rest of the "
+        "episode with the geometric shell added (the larger of the two occupancies): a model that imagines little "
+        "where it has no evidence leaves the horizon empty while the scene is far from covered; 0 turns this off",
+    )
 
     def merged(self, **overrides: Any) -> "PlanParams":
         """These parameters with ``overrides`` (``None`` values ignored), validated again; raises

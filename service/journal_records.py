@@ -107,7 +107,7 @@ def decode_value(value: Any) -> Any:
     return value
 
 
-_UPDATE_FIELDS = ("rng_state", "first_plan_gain", "sent")
+_UPDATE_FIELDS = ("rng_state", "first_plan_gain", "sent", "plans_without_gain")
 assert tuple(f.name for f in fields(PlanUpdate)) == _UPDATE_FIELDS, "journal every PlanUpdate field"
 
 
@@ -118,7 +118,8 @@ def encode_update(update: PlanUpdate) -> dict:
 def decode_update(record: dict) -> PlanUpdate:
     sent = record["sent"]
     return PlanUpdate(rng_state=record["rng_state"], first_plan_gain=record["first_plan_gain"],
-                      sent=None if sent is None else (np.asarray(sent[0]), np.asarray(sent[1])))
+                      sent=None if sent is None else (np.asarray(sent[0]), np.asarray(sent[1])),
+                      plans_without_gain=record.get("plans_without_gain"))  # absent from older journals
 
 
 def pack_record(record: dict) -> bytes:

@@ -27,6 +27,7 @@ from .render import PLANNING_RENDER, GaussianBlocks, gaussian_blocks, render_bat
 from .plan_reply import plan_outcome, visited_keys
 from .search import beam_search
 from .session_view import PlanOutcome, SessionView
+from .shell_fallback import GAIN_STALL_FRACTION, fallen_back, low_gain_count, planning_occupancy
 from .traps import best_translation, escape_trap, find_trap, root_exits, root_translations, stall_reason
 
 def render_effects(
@@ -153,7 +154,7 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
     """Beam search (or greedy one-step search) over the Imagined-Gaussian coverage gain."""
     t0 = time.perf_counter()
     spec = view.spec
-    occupancy = view.occupancy.predict(view.proxies)
+    occupancy = planning_occupancy(view, params, look_ahead=not greedy)
     t1 = time.perf_counter()
     gaussians = build_gaussians(view.proxies, occupancy, drop_hidden=view.occupancy.drops_hidden)
     checker = collision_checker(view, gaussians)
@@ -207,16 +208,22 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
         status = PlanStatus.EXPLORED
         reason = (f"best accumulated gain {best.total:.2f} is below {params.explored_fraction:g} x the first "
                   f"plan's {reference:.2f}: nothing novel left within reach")
+    low_gain_plans = None if greedy else low_gain_count(view, params, best.total, reference)
+    if not greedy and fallen_back(view, params):
+        reason += f" (with the geometric shell added: {view.plans_without_gain} plans since the gain fell under " \
+                  f"{GAIN_STALL_FRACTION:g} x the first plan's)"
     trap = find_trap(view, params, best.total, exits, one_step=greedy)
 
+    outcome = None
     if trap is not None:
         outcome = escape_trap(
             view, params, trap, checker, lambda: collision_checker(view),
             lambda: translation_escape(view, params, gaussians.novelty, evaluate, checker, trap, stats, first_plan_gain,
                                        beams),
             stats, first_plan_gain, return_beams)
-        if outcome is not None:
-            return outcome
-        reason += f" ({trap.reason}, but no reachable pose that sees unexplored space is worth an escape)"
-    return plan_outcome(view, params, poses, best.actions, best.gains, stats, status=status, reason=reason, beams=beams,
-                        first_plan_gain=first_plan_gain)
+        if outcome is None:
+            reason += f" ({trap.reason}, but no reachable pose that sees unexplored space is worth an escape)"
+    if outcome is None:
+        outcome = plan_outcome(view, params, poses, best.actions, best.gains, stats, status=status, reason=reason,
+                               beams=beams, first_plan_gain=first_plan_gain)
+    return PlanOutcome(outcome.result, replace(outcome.update, plans_without_gain=low_gain_plans))

@@ -96,6 +96,7 @@ class SessionState:
         self._last_plan: tuple[np.ndarray, np.ndarray] | None = None  # (start, first target) positions
         self.frames_since_translation = 0  # trap detection: frames since the camera last translated
         self.frames_without_growth = 0  # trap detection (one-step strategies): frames in a row that added nothing
+        self.plans_without_gain = 0  # the shell fallback (look-ahead strategies): plans in a row with little gain
         self.reports_move = False  # the client has said what became of a move: no more guessing
         self.camera_poses: list[np.ndarray] = []  # [4, 4] float64 camera-to-world, one per frame
         self.last_seq: int | None = None
@@ -201,6 +202,7 @@ class SessionState:
             rng_state=self.rng.bit_generator.state,
             frames_since_translation=self.frames_since_translation,
             frames_without_growth=self.frames_without_growth,
+            plans_without_gain=self.plans_without_gain,
         )
 
     def plan(self, params: PlanParams, return_beams: bool = False, stop: StopSignal | None = None) -> PlanResult:
@@ -225,6 +227,8 @@ class SessionState:
             self.rng.bit_generator.state = update.rng_state
         if self.first_plan_gain is None and update.first_plan_gain is not None:
             self.first_plan_gain = update.first_plan_gain
+        if update.plans_without_gain is not None:
+            self.plans_without_gain = update.plans_without_gain
         self._last_plan = update.sent
         self.n_plans += 1
 
@@ -326,6 +330,7 @@ class SessionState:
             "first_plan_gain": self.first_plan_gain,
             "frames_since_translation": self.frames_since_translation,
             "frames_without_growth": self.frames_without_growth,
+            "plans_without_gain": self.plans_without_gain,
             "reports_move": self.reports_move,
             "last_seq": self.last_seq,
             "recent_seqs": torch.tensor(list(self._recent_order), dtype=torch.int64),
@@ -358,6 +363,7 @@ class SessionState:
         self.first_plan_gain = state["first_plan_gain"]
         self.frames_since_translation = int(state["frames_since_translation"])
         self.frames_without_growth = int(state.get("frames_without_growth", 0))  # absent from older snapshots
+        self.plans_without_gain = int(state.get("plans_without_gain", 0))  # absent from older snapshots
         self.reports_move = bool(state["reports_move"])
         self.last_seq = state["last_seq"]
         self._recent_order = deque(int(s) for s in state["recent_seqs"].tolist())

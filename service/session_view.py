@@ -87,6 +87,10 @@ class SessionView:
     frames_without_growth: int = 0
     """The last frames in a row that added almost nothing to the map (:func:`.traps.added_nothing`):
     what trap detection counts for the one-step strategies."""
+    plans_without_gain: int = 0
+    """The last look-ahead plans in a row whose best gain was under
+    :data:`.shell_fallback.GAIN_STALL_FRACTION` of the first plan's (it stops resetting once it
+    reaches ``gain_stall_plans``): what decides the fallback on the geometric shell."""
     stop: StopSignal = field(default_factory=StopSignal)
     """The plan's deadline and cancellation: long searches poll it and return what they have."""
 
@@ -113,6 +117,9 @@ class PlanUpdate:
     sent: Segment | None = None
     """The first move of the trajectory, from the current camera centre: a frame that arrives still
     at its start means the robot refused it."""
+    plans_without_gain: int | None = None
+    """The session's new count of low-gain plans (:attr:`SessionView.plans_without_gain`);
+    ``None``: unchanged (strategies that do not keep it, and searches cut short)."""
 
 
 @dataclass(frozen=True)

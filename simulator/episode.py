@@ -48,6 +48,7 @@ class EpisodeConfig:
     occupancy: Optional[str] = None  # the planner's occupancy model (default: its own, 'geometric')
     occupancy_weights: Optional[str] = None  # a learned model's weights by name (default: the shipped ones)
     discount: Optional[float] = None  # gamma of the accumulated gain (default: the planner's)
+    gain_stall_plans: Optional[int] = None  # PlanParams.gain_stall_plans (default: the planner's)
     pose_noise_m: float = 0.0  # sigma of the translation noise on the poses the planner receives, metres per axis
     pose_noise_deg: float = 0.0  # sigma of the rotation noise (random axis) on those poses, degrees
     return_beams: bool = False  # ask every plan for its final beams (a viewer draws them)
@@ -111,6 +112,7 @@ def session_spec_for(scene: Scene, config: EpisodeConfig, sensor: DepthSensor) -
         execute_steps=min(config.execute_steps or defaults.execute_steps, horizon),
         explored_fraction=config.explored_fraction,
         discount=config.discount,
+        gain_stall_plans=config.gain_stall_plans,
     )
     return SessionSpec(
         bounds=scene.spec.bounds,

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS
+from magician.schemas import DEFAULT_OCCUPANCY_WEIGHTS, PlanParams
 from magician.simulator.bench import report, report_rows, report_tables
 from magician.simulator.scenes import load_scene
 from magician.simulator.bench.config import (
@@ -338,6 +338,21 @@ def test_a_planar_run_is_keyed_with_its_discount_and_its_cylinder_body():
         Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings()).key(scene)
     legacy = json.loads(Run("indoor_simple", "magician", 0, 8, 0, PlannerSettings(discount=0.7)).key(scene))[-1]
     assert "discount" not in legacy
+
+
+def test_a_learned_run_is_keyed_with_its_shell_fallback_and_a_geometric_run_is_not():
+    """Learned rows recorded before the fallback (``gain_stall_plans``) are not taken for runs with
+    it; the geometric model never falls back on itself, so its rows keep their keys."""
+    scene = load_scene("statue")
+    learned = PlannerSettings(occupancy="learned")
+    key = json.loads(Run("statue", "magician", 0, 8, 0, learned).key(scene))[-1]
+    assert key["gain_stall_plans"] == PlanParams().gain_stall_plans > 0
+    before = json.loads(Run("statue", "magician", 0, 8, 0, learned.replace(gain_stall_plans=0)).key(scene))[-1]
+    assert "gain_stall_plans" not in before
+    geometric = json.loads(Run("statue", "magician", 0, 8, 0, PlannerSettings()).key(scene))[-1]
+    greedy = json.loads(Run("statue", "greedy", 0, 8, 0, learned).key(scene))[-1]
+    assert "gain_stall_plans" not in geometric and "gain_stall_plans" not in greedy  # neither falls back
+    assert plan_runs(QUICK, seed=0, sweeps={"gain_stall_plans": [0, 5]})  # a sweep parameter
 
 
 def test_weights_of_the_learned_model_are_a_setting_of_their_own_and_only_for_it():

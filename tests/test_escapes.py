@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from magician.schemas import Box, DroneGridSpace, MoveReport, PlanStats, PlanStatus
 from magician.service.pipeline import root_exits
 from magician.service.collision import CollisionChecker
 from magician.service.pipeline import collision_checker
+from magician.service.occupancy import GeometricOccupancy
+from magician.service.shell_fallback import planning_occupancy
 from magician.service.traps import Trap, escape_trap, find_trap, plan_escape, plan_new_position
 from magician.simulator.episode import EpisodeConfig, _EpisodeLoop
 from magician.simulator.metrics import CoverageTracker
@@ -251,3 +254,61 @@ def test_an_episode_records_its_escapes(open_field):
     while not loop.done():
         loop.step(_NoBar())
     assert loop.statuses[0] == "escape"
+
+
+def test_a_learned_session_whose_plans_find_little_falls_back_on_the_shell(open_field):
+    """Magician with the learned occupancy planned ~1 % of its first plan's gain for 30 steps on
+    laikago_chassis while coverage stayed flat: once ``gain_stall_plans`` plans in a row found
+    under ``GAIN_STALL_FRACTION`` of the first plan's gain, it plans with the geometric shell
+    added, for the rest of the episode. A reference far above every gain (as if the first view
+    had been rich) makes each plan low."""
+    _, _, bounds, sensor = open_field
+    space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=5, ny=5, nz=3,
+                           n_elevation=3, n_azimuth=4)
+    state = make_state(space, bounds, beam_width=3, horizon=4, gain_stall_plans=3, occupancy="learned")
+    observe(state, sensor, space.pose((1, 2, 1, 1, 1)))
+    first = state.plan(state.spec.params)
+    assert first.status is PlanStatus.OK and state.plans_without_gain == 0
+    state.first_plan_gain = 1e3 * sum(first.gains)
+    low = [state.plan(state.spec.params) for _ in range(3)]
+    assert state.plans_without_gain == 3 and all("shell added" not in p.reason for p in low)
+    learned_only = state.plan(state.spec.params.merged(gain_stall_plans=0))
+    plan = state.plan(state.spec.params)
+    assert "with the geometric shell added" in plan.reason, plan.reason
+    assert "shell added" not in learned_only.reason
+    model = state.occupancy.predict(state.proxies)
+    shell = GeometricOccupancy().predict(state.proxies)
+    planned = planning_occupancy(state.view(), state.spec.params, look_ahead=True)
+    assert torch.equal(planned, torch.maximum(model, shell)) and bool((planned > model).any())
+    assert torch.equal(planning_occupancy(state.view(), state.spec.params, look_ahead=False), model)  # greedy
+    state.first_plan_gain = sum(first.gains)  # a plan that finds much no longer ends the fallback
+    assert "shell added" in state.plan(state.spec.params).reason and state.plans_without_gain >= 3
+    restored = make_state(space, bounds, beam_width=3, horizon=4, gain_stall_plans=3, occupancy="learned")
+    restored.load_state_dict(state.state_dict())
+    assert restored.plans_without_gain == state.plans_without_gain
+
+
+def test_a_geometric_session_never_adds_its_own_shell(open_field):
+    _, _, bounds, sensor = open_field
+    space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=5, ny=5, nz=3,
+                           n_elevation=3, n_azimuth=4)
+    state = make_state(space, bounds, beam_width=3, horizon=4, gain_stall_plans=1)
+    observe(state, sensor, space.pose((1, 2, 1, 1, 1)))
+    first = state.plan(state.spec.params)
+    state.first_plan_gain = 1e3 * sum(first.gains)
+    plans = [state.plan(state.spec.params) for _ in range(2)]
+    assert state.plans_without_gain == 2 and all("shell added" not in p.reason for p in plans)
+    assert plans[-1].stats.n_gaussians == first.stats.n_gaussians
+
+
+def test_greedy_keeps_no_count_of_low_gain_plans(open_field):
+    """The one-step strategies are judged by what their frames add (``stall_steps``), not by gain."""
+    _, _, bounds, sensor = open_field
+    space = DroneGridSpace(camera_box=Box(min=(-20, -20, 2), max=(20, 20, 26)), nx=5, ny=5, nz=3,
+                           n_elevation=3, n_azimuth=4)
+    state = make_state(space, bounds, strategy="greedy", gain_stall_plans=1, occupancy="learned")
+    observe(state, sensor, space.pose((1, 2, 1, 1, 1)))
+    state.plan(state.spec.params)
+    state.first_plan_gain *= 1e3
+    plan = state.plan(state.spec.params)
+    assert state.plans_without_gain == 0 and "shell added" not in plan.reason

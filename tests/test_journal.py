@@ -387,11 +387,13 @@ def test_plan_updates_survive_the_record_encoding_exactly():
     state = rng.bit_generator.state
     assert state["state"]["state"] >= 2**64 or state["state"]["inc"] >= 2**64  # beyond msgpack's ints
     update = PlanUpdate(rng_state=state, first_plan_gain=0.1 + 0.2,
-                        sent=(np.array([0.1, -2.0, 3.5]), np.array([1e-300, 2.0, np.pi])))
+                        sent=(np.array([0.1, -2.0, 3.5]), np.array([1e-300, 2.0, np.pi])), plans_without_gain=7)
     import msgpack
 
     back = decode_update(decode_value(msgpack.unpackb(msgpack.packb(encode_update(update)), raw=False)))
-    assert back.rng_state == state and back.first_plan_gain == update.first_plan_gain
+    assert back.rng_state == state and back.first_plan_gain == update.first_plan_gain and back.plans_without_gain == 7
+    older = {k: v for k, v in encode_update(update).items() if k != "plans_without_gain"}  # a journal from before the count
+    assert decode_update(decode_value(older)).plans_without_gain is None
     assert all(np.array_equal(a, b) and a.dtype == np.float64 for a, b in zip(back.sent, update.sent))
     assert decode_value(encode_value([-(2**70), 2**64 - 1, -(2**63)])) == [-(2**70), 2**64 - 1, -(2**63)]
 

@@ -19,6 +19,7 @@ from magician.schemas import (
     SessionSpec, pack, unpack,
 )
 from magician.service.collision import CollisionChecker
+from magician.service.occupancy import create_occupancy
 from magician.service.gaussians import build_gaussians
 from magician.service.pipeline import collision_checker, obstacle_points, root_exits, root_translations
 from magician.service.session_state import SessionState
@@ -41,11 +42,11 @@ def slab(lo, hi) -> trimesh.Trimesh:
 
 
 def make_state(space, bounds: Box, strategy: str = "magician", radius: float | None = None, sensor_range: float = 60.0,
-               **params) -> SessionState:
+               occupancy: str = "geometric", **params) -> SessionState:
     spec = SessionSpec(bounds=bounds, action_space=space, sensor_intrinsics=SENSOR, planning_intrinsics=PLANNING,
                        sensor_range=sensor_range, strategy=strategy, params=PlanParams(**params),
-                       planner=PlannerOptions(proxy_density=0.15, collision_radius=radius))
-    return SessionState("traps", spec, torch.device("cpu"), STRATEGIES[strategy])
+                       planner=PlannerOptions(proxy_density=0.15, collision_radius=radius, occupancy=occupancy))
+    return SessionState("traps", spec, torch.device("cpu"), STRATEGIES[strategy], create_occupancy(spec.planner))
 
 
 def observe(state: SessionState, sensor: DepthSensor, pose: np.ndarray, last_move=None) -> None:

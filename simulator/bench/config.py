@@ -51,6 +51,7 @@ class PlannerSettings:
     occupancy: str = PlannerOptions().occupancy
     discount: Optional[float] = None  # None: the robot's (default_discount), resolved per scene by on_robot
     occupancy_weights: Optional[str] = None  # a 'learned' model's weights by name; None: the shipped default
+    gain_stall_plans: Optional[int] = None  # None: the planner's, resolved by on_robot (0 where it does nothing)
 
     def __post_init__(self) -> None:
         # Validated once, here, with the wire contract's own limits.
@@ -58,7 +59,8 @@ class PlannerSettings:
 
         try:
             PlanParams(horizon=self.horizon, beam_width=self.beam_width, execute_steps=self.execute_steps,
-                       discount=self.discount)
+                       discount=self.discount, **({} if self.gain_stall_plans is None else
+                                                  {"gain_stall_plans": self.gain_stall_plans}))
             PlannerOptions(proxy_density=self.proxy_density, occupancy=self.occupancy,
                            occupancy_weights=self.occupancy_weights)
         except ValidationError as exc:
@@ -76,7 +78,9 @@ class PlannerSettings:
             # Added later: spelt out only when not the default, so that the keys of runs recorded
             # before these settings existed stay the keys of the same runs (the bench resumes them).
         } | canonical_settings({"occupancy": self.occupancy, "occupancy_weights": self.weights_name,
-                                **({} if self.discount is None else {"discount": float(self.discount)})})
+                                **({} if self.discount is None else {"discount": float(self.discount)}),
+                                **({} if self.gain_stall_plans is None else
+                                   {"gain_stall_plans": int(self.gain_stall_plans)})})
 
     @property
     def weights_name(self) -> Optional[str]:
@@ -93,11 +97,22 @@ class PlannerSettings:
         so a run's key says what ran."""
         return self if self.discount is not None else self.replace(discount=default_discount(kind, self.occupancy))
 
+    def for_strategy(self, strategy: str) -> "PlannerSettings":
+        """These settings with ``gain_stall_plans`` resolved where none was given: the planner's
+        for magician with a model other than geometric, else 0, since only magician falls back on
+        the geometric shell and the geometric model never on itself (those rows keep the keys they
+        had before the setting existed)."""
+        if self.gain_stall_plans is not None:
+            return self
+        falls_back = strategy == "magician" and self.occupancy != "geometric"
+        return self.replace(gain_stall_plans=PlanParams().gain_stall_plans if falls_back else 0)
+
 
 LEGACY_DISCOUNT = 0.7
 """The discount every run had before it depended on the robot (issue 12): rows recorded then do not
 spell it out."""
-LATE_SETTINGS = {"occupancy": PlannerOptions().occupancy, "discount": LEGACY_DISCOUNT, "occupancy_weights": None}
+LATE_SETTINGS = {"occupancy": PlannerOptions().occupancy, "discount": LEGACY_DISCOUNT, "occupancy_weights": None,
+                 "gain_stall_plans": 0}
 """Settings added after runs were first recorded, with the value such rows ran at: a settings dict
 spells them out only when they differ from it (see ``PlannerSettings.as_dict``)."""
 
@@ -139,6 +154,8 @@ SWEEPS = {
                        "weights of the learned model, by name (with --occupancy learned; extra ones from "
                        "--occupancy-weights DIR)"),
         SweepParameter("discount", float, ("magician",), "discount gamma of the accumulated gain (0.7, 0.85, 1.0)"),
+        SweepParameter("gain_stall_plans", int, ("magician",),
+                       "low-gain plans in a row before a non-geometric model falls back on the shell (0: never)"),
     )
 }
 
@@ -212,8 +229,9 @@ class Run:
     sweep: tuple[tuple[str, float], ...] = ()
 
     def settings_on(self, scene) -> PlannerSettings:
-        """The settings this run has on ``scene``: the robot's discount where none was given."""
-        return self.settings.on_robot(scene.spec.action_space().kind)
+        """The settings this run has on ``scene``: the robot's discount and the strategy's shell
+        fallback where none was given."""
+        return self.settings.on_robot(scene.spec.action_space().kind).for_strategy(self.strategy)
 
     def key(self, scene) -> str:
         """The key of this run on ``scene`` (its loaded :class:`~magician.simulator.scenes.mesh.Scene`).

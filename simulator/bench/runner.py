@@ -182,7 +182,7 @@ def execute_run(run: Run, suite: Suite, scenes: BenchScenes, connection: Planner
     config = EpisodeConfig(steps=run.steps, start=run.start, strategy=run.strategy, seed=run.seed, horizon=s.horizon,
                            beam_width=s.beam_width, execute_steps=s.execute_steps, planning_scale=s.planning_scale,
                            proxy_density=s.proxy_density, occupancy=s.occupancy, discount=s.discount,
-                           occupancy_weights=s.occupancy_weights,
+                           occupancy_weights=s.occupancy_weights, gain_stall_plans=s.gain_stall_plans,
                            plan_timeout=plan_timeout)
     t0 = time.perf_counter()
     try:
