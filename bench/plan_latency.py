@@ -13,6 +13,7 @@ Runs in-process on the planner core (no Zenoh), closing the loop with the Embree
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -31,6 +32,7 @@ from magician.service.device import resolve_device  # noqa: E402
 from magician.service.naive_planner import naive_plan  # noqa: E402
 from magician.service.occupancy import create_occupancy  # noqa: E402
 from magician.service.session_state import SessionState  # noqa: E402
+from magician.service.shell_fallback import fallen_back  # noqa: E402
 from magician.service.strategies import STRATEGIES  # noqa: E402
 from magician.simulator.episode import EpisodeConfig, session_spec_for  # noqa: E402
 from magician.simulator.rig import simulator_for  # noqa: E402
@@ -118,13 +120,22 @@ def main(argv=None) -> int:
 
 
 def measure(state, frames, params, step, repeats, with_naive, others=()) -> dict:
-    times, plans = [], []
+    times, plans, shell_times, shell_plans = [], [], [], []
     other_times = {name: [] for name in others if STRATEGIES[name] is not state.strategy}
+    # A learned session's plan once it has fallen back on the geometric shell (shell_fallback.py),
+    # timed on the same state beside the plain one.
+    shell_view = (dataclasses.replace(state.view(), plans_without_gain=params.gain_stall_plans)
+                  if state.occupancy.name != "geometric" and params.gain_stall_plans else None)
     for _ in range(repeats):
         state.occupancy.forget_prediction()  # every plan of an episode follows a new frame: time the prediction too
         t0 = time.perf_counter()
         plans.append(state.strategy(state.view(), params, False).result)  # measured, not applied to the episode
         times.append(time.perf_counter() - t0)
+        if shell_view is not None:
+            state.occupancy.forget_prediction()
+            t0 = time.perf_counter()
+            shell_plans.append(state.strategy(shell_view, params, False).result)
+            shell_times.append(time.perf_counter() - t0)
         for name, spent in other_times.items():  # interleaved: a load change on shared cores hits all alike
             state.occupancy.forget_prediction()
             t0 = time.perf_counter()
@@ -137,7 +148,11 @@ def measure(state, frames, params, step, repeats, with_naive, others=()) -> dict
         "gaussians": plan.stats.n_gaussians, "stages_s": plan.stats.stage_times_s,
         "renders_per_s": plan.stats.n_poses_rendered / max(plan.stats.stage_times_s["render"], 1e-9),
         "ms_per_distinct_pose": 1000 * percentile(times, 50) / max(plan.stats.n_poses_rendered, 1),
+        "fallen_back": fallen_back(state.view(), params),
     }
+    if shell_times:
+        row |= {"shell_plan_p50_s": percentile(shell_times, 50), "shell_plan_p95_s": percentile(shell_times, 95),
+                "shell_gaussians": shell_plans[-1].stats.n_gaussians}
     if other_times:
         row["strategies"] = {name: {"plan_p50_s": percentile(t, 50), "plan_p95_s": percentile(t, 95),
                                     "over_magician": percentile(t, 50) / percentile(times, 50)}
@@ -154,9 +169,11 @@ def measure(state, frames, params, step, repeats, with_naive, others=()) -> dict
 
 def format_row(r: dict) -> str:
     naive = f", naive {r['naive_s']:.2f} s ({r['naive_over_optimised']:.1f}x, same answer: {r['same_answer']})" if "naive_s" in r else ""
+    shell = (f"; with the shell added (fallback{' on' if r['fallen_back'] else ' off'} here): p50 "
+             f"{1000 * r['shell_plan_p50_s']:.0f} ms, {r['shell_gaussians']} Gaussians" if "shell_plan_p50_s" in r else "")
     return (f"step {r['step']:3d}: plan p50 {1000 * r['plan_p50_s']:.0f} ms, p95 {1000 * r['plan_p95_s']:.0f} ms, "
             f"occupancy {1000 * r['stages_s'].get('occupancy', 0.0):.0f} ms, {r['poses_rendered']} poses, "
-            f"{r['gaussians']} Gaussians, {r['ms_per_distinct_pose']:.2f} ms/pose{naive}")
+            f"{r['gaussians']} Gaussians, {r['ms_per_distinct_pose']:.2f} ms/pose{naive}{shell}")
 
 
 def print_table(report: dict) -> None:
