@@ -27,7 +27,7 @@ from .render import PLANNING_RENDER, GaussianBlocks, gaussian_blocks, render_bat
 from .plan_reply import plan_outcome, visited_keys
 from .search import beam_search
 from .session_view import PlanOutcome, SessionView
-from .shell_fallback import GAIN_STALL_FRACTION, fallen_back, low_gain_count, planning_occupancy
+from .shell_fallback import fallback_note, low_gain_count, planning_occupancy
 from .traps import best_translation, escape_trap, find_trap, root_exits, root_translations, stall_reason
 
 def render_effects(
@@ -209,9 +209,7 @@ def plan_beam_search(view: SessionView, params: PlanParams, return_beams: bool, 
         reason = (f"best accumulated gain {best.total:.2f} is below {params.explored_fraction:g} x the first "
                   f"plan's {reference:.2f}: nothing novel left within reach")
     low_gain_plans = None if greedy else low_gain_count(view, params, best.total, reference)
-    if not greedy and fallen_back(view, params):
-        reason += f" (with the geometric shell added: {view.plans_without_gain} plans since the gain fell under " \
-                  f"{GAIN_STALL_FRACTION:g} x the first plan's)"
+    reason += fallback_note(view, params, look_ahead=not greedy)
     trap = find_trap(view, params, best.total, exits, one_step=greedy)
 
     outcome = None

@@ -26,10 +26,21 @@ GAIN_STALL_FRACTION = 0.1
 """A look-ahead plan whose best accumulated gain is under this fraction of the first plan's found little."""
 
 
+def _count_reached(view: SessionView, params: PlanParams) -> bool:
+    return bool(params.gain_stall_plans) and view.plans_without_gain >= params.gain_stall_plans
+
+
 def fallen_back(view: SessionView, params: PlanParams) -> bool:
     """Whether the session plans with the geometric shell added (the count reached ``gain_stall_plans``)."""
-    return bool(params.gain_stall_plans) and view.plans_without_gain >= params.gain_stall_plans \
-        and view.occupancy.name != "geometric"
+    return _count_reached(view, params) and view.occupancy.name != "geometric"
+
+
+def fallback_note(view: SessionView, params: PlanParams, look_ahead: bool) -> str:
+    """What a plan's reason adds when it was made with the shell added ("" otherwise)."""
+    if not (look_ahead and fallen_back(view, params)):
+        return ""
+    return (f" (with the geometric shell added: {view.plans_without_gain} plans since the gain fell under "
+            f"{GAIN_STALL_FRACTION:g} x the first plan's)")
 
 
 def low_gain_count(view: SessionView, params: PlanParams, best_total: float, reference: float | None) -> int:
@@ -38,8 +49,7 @@ def low_gain_count(view: SessionView, params: PlanParams, best_total: float, ref
     resets: the fallback lasts for the episode (the shell's gain would end it at once, and the
     next plan would stall again)."""
     low = reference is not None and best_total < GAIN_STALL_FRACTION * reference
-    kept = bool(params.gain_stall_plans) and view.plans_without_gain >= params.gain_stall_plans
-    return view.plans_without_gain + 1 if low or kept else 0
+    return view.plans_without_gain + 1 if low or _count_reached(view, params) else 0
 
 
 def planning_occupancy(view: SessionView, params: PlanParams, look_ahead: bool) -> torch.Tensor:
